@@ -1,0 +1,40 @@
+"""Class lists and camera orders of the two benchmarks (DESIGN.md sections 2 and 3)."""
+
+from __future__ import annotations
+
+NUSCENES_CAMERAS = (
+    "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT",
+)
+DEEPACCIDENT_CAMERAS = (
+    "Camera_Back", "Camera_BackLeft", "Camera_FrontLeft", "Camera_Front", "Camera_FrontRight",
+    "Camera_BackRight",
+)
+REFERENCE_CAMERA_INDEX = 3  # C4 = front camera, the panorama's forward direction
+NOMINAL_FOV_DEG = (110.0, 70.0, 70.0, 70.0, 70.0, 70.0)  # the paper's per-camera FOVs, C1..C6
+
+NUSCENES_CLASSES = (
+    "drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider",
+)
+# nuScenes map expansion layers rasterised into each class, per --drivable-area choice.
+NUSCENES_CLASS_LAYERS = {
+    "layer": {
+        "drivable_area": ("drivable_area",),
+        "ped_crossing": ("ped_crossing",),
+        "walkway": ("walkway",),
+        "stop_line": ("stop_line",),
+        "carpark_area": ("carpark_area",),
+        "divider": ("road_divider", "lane_divider"),
+    },
+}
+NUSCENES_CLASS_LAYERS["segments"] = {
+    **NUSCENES_CLASS_LAYERS["layer"], "drivable_area": ("road_segment", "lane"),
+}
+
+# CARLA 0.9.10-0.9.13 semantic tags (old numbering), index = tag.
+CARLA_TAGS = (
+    "unlabeled", "building", "fence", "other", "pedestrian", "pole", "road_line", "road",
+    "side_walk", "vegetation", "vehicles", "wall", "traffic_sign", "sky", "ground", "bridge",
+    "rail_track", "guard_rail", "traffic_light", "static", "dynamic", "water", "terrain",
+)
+DEEPACCIDENT_TAGS = (1, 2, 4, 5, 6, 7, 8, 9, 10, 11, 14, 15, 17, 19, 20, 21, 22)
+DEEPACCIDENT_CLASSES = tuple(CARLA_TAGS[t] for t in DEEPACCIDENT_TAGS)

@@ -1,0 +1,55 @@
+"""The panorama coordinate frame shared by every geometry (DESIGN.md section 2).
+
+The panorama frame is right-handed with x to the right, y forward and z up; its forward axis is
+the yaw of CAM_FRONT's optical axis, projected on the ego frame's horizontal plane. Column k of a
+``PANO_WIDTH``-wide panorama looks at azimuth theta(k) (0 = forward, increasing to the right) and
+row r at elevation phi(r) (0 = horizontal, positive up). The authors build a 900-row canvas over
++-25 degrees and keep rows 150..749, so the 600 rows span about 33.3 degrees.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PANO_HEIGHT = 600
+PANO_WIDTH = 9600
+CANVAS_HEIGHT = 900
+CANVAS_ROW_OFFSET = 150
+CANVAS_VERTICAL_FOV_DEG = 50.0
+
+
+def column_azimuth(columns: np.ndarray | float, width: int = PANO_WIDTH) -> np.ndarray:
+    """Azimuth in radians of 0-based panorama columns (0 = forward, positive to the right)."""
+    return (np.asarray(columns, dtype=np.float64) - width / 2 - 0.5) / width * 2.0 * np.pi
+
+
+def row_elevation(rows: np.ndarray | float, height: int = PANO_HEIGHT) -> np.ndarray:
+    """Elevation in radians of 0-based panorama rows (0 = horizontal, positive up).
+
+    ``height`` other than 600 scales the same 33.3 degree band (used for small test panoramas).
+    """
+    scale = PANO_HEIGHT / height
+    canvas_row = (np.asarray(rows, dtype=np.float64) + 0.5) * scale - 0.5 + CANVAS_ROW_OFFSET
+    return -np.deg2rad((canvas_row - CANVAS_HEIGHT / 2 - 0.5) / CANVAS_HEIGHT * CANVAS_VERTICAL_FOV_DEG)
+
+
+def ray_directions(height: int = PANO_HEIGHT, width: int = PANO_WIDTH) -> np.ndarray:
+    """Unit viewing rays of every panorama pixel, (height, width, 3) float64, panorama frame."""
+    theta = column_azimuth(np.arange(width), width)[None, :]
+    phi = row_elevation(np.arange(height), height)[:, None]
+    cos_phi = np.cos(phi)
+    return np.stack(
+        np.broadcast_arrays(cos_phi * np.sin(theta), cos_phi * np.cos(theta), np.sin(phi)), axis=-1
+    )
+
+
+def panorama_to_ego(front_yaw: float) -> np.ndarray:
+    """3x3 rotation taking panorama-frame vectors to the ego frame (x forward, y left, z up).
+
+    ``front_yaw`` is the yaw in radians of CAM_FRONT's optical axis in the ego frame.
+    """
+    c, s = np.cos(front_yaw), np.sin(front_yaw)
+    yaw = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    # panorama (right, forward, up) -> ego (forward, left, up) before the yaw.
+    axes = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return yaw @ axes

@@ -1,0 +1,19 @@
+"""Shared test fixtures: paths to the genuine nuScenes frame shipped in ../shared."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+SCENE_0061 = SHARED / "data" / "nuscenes-scene-0061"
+
+
+@pytest.fixture(scope="session")
+def scene_0061() -> Path:
+    """The one-frame genuine nuScenes root (v1.0-mini, scene-0061) with the authors' panorama."""
+    if not SCENE_0061.is_dir():
+        pytest.fail(f"missing test data {SCENE_0061}: the shared/ folder must sit beside the repository")
+    return SCENE_0061
