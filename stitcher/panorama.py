@@ -9,6 +9,8 @@ row r at elevation phi(r) (0 = horizontal, positive up). The authors build a 900
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 PANO_HEIGHT = 600
@@ -53,3 +55,52 @@ def panorama_to_ego(front_yaw: float) -> np.ndarray:
     # panorama (right, forward, up) -> ego (forward, left, up) before the yaw.
     axes = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     return yaw @ axes
+
+
+class CameraSampling(NamedTuple):
+    """Where one camera is sampled for every pixel of a panorama: a geometry's answer for one camera.
+
+    ``x``, ``y``: (H, W) float32 source pixel coordinates in the camera image (0-based, integers at
+    pixel centres, OpenCV convention); ``weight``: (H, W) float32 blend weight, 0 where the camera
+    does not contribute. ``box`` = (x_lo, y_lo, x_hi, y_hi): the source pixels a bilinear tap may
+    read; a tap outside it reads -1, and a sample whose blue channel then interpolates below 0 is
+    dropped (the authors' border rule, spec/stitcher.md item 7; a geometry whose weights vanish
+    before the box edge never triggers it).
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    weight: np.ndarray
+    box: tuple[int, int, int, int]
+
+
+def project_rays(
+    matrix: np.ndarray, offset: np.ndarray, height: int = PANO_HEIGHT, width: int = PANO_WIDTH,
+    columns: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Apply ``h = matrix @ d + offset`` to the rays d of a panorama's pixels and dehomogenise.
+
+    Every geometry here maps a ray to a camera pixel this way (a pinhole projection, possibly of a
+    point on a sphere around the rig centre). ``columns`` (0-based indices, default all) selects
+    the panorama columns evaluated. Returns (x, y, z) as (height, len(columns)) float32 with
+    x = h0 / h2, y = h1 / h2 and z = h2; where z <= 0 the ray points behind the image plane and x, y
+    are 0. Computed from the separable form d = (cos phi sin theta, cos phi cos theta, sin phi), so
+    no (height, width, 3) ray array is ever materialised.
+    """
+    matrix = np.asarray(matrix, dtype=np.float64)
+    offset = np.asarray(offset, dtype=np.float64)
+    theta = column_azimuth(np.arange(width) if columns is None else columns, width)
+    phi = row_elevation(np.arange(height), height)
+    cos_phi = np.cos(phi).astype(np.float32)[:, None]
+    sin_theta, cos_theta = np.sin(theta), np.cos(theta)
+    h = []
+    for row, shift in zip(matrix, offset):
+        along = (row[0] * sin_theta + row[1] * cos_theta).astype(np.float32)[None, :]
+        vertical = (row[2] * np.sin(phi) + shift).astype(np.float32)[:, None]
+        h.append(cos_phi * along + vertical)
+    z = h[2]
+    ahead = z > 0
+    safe_z = np.where(ahead, z, np.float32(1))
+    x = np.where(ahead, h[0] / safe_z, np.float32(0))
+    y = np.where(ahead, h[1] / safe_z, np.float32(0))
+    return x, y, z

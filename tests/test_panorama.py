@@ -16,7 +16,7 @@ def test_column_azimuth_matches_design_formula():
     # Forward (azimuth 0) falls at k = 4800.5, the authors' convention; the seam at the edges.
     assert column_azimuth(4800) < 0 < column_azimuth(4801)
     step = 2 * np.pi / 9600
-    assert abs(column_azimuth(0) + np.pi) < step and abs(column_azimuth(9599) - np.pi) < step
+    assert np.isclose(column_azimuth(9599) - column_azimuth(0), 2 * np.pi - step)  # full circle
 
 
 def test_rows_are_the_kept_band_of_the_900_row_canvas():

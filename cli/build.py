@@ -1,0 +1,163 @@
+"""``onebev-build``: build a OneBEV benchmark (panorama + BEV label shards) from a public dataset.
+
+One pipeline (``stitcher.build``) serves every dataset; each subcommand only constructs its data
+source. The options shared by all datasets are declared once, in :func:`build_options`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import click
+from tqdm import tqdm
+
+from stitcher.build import (CODECS, GEOMETRIES, BuildOptions, BuildSummary, Part, PreparedBuild,
+                            prepare_build, run_build, write_manifest_only)
+from stitcher.errors import OneBevError
+from stitcher.sources.base import DataSource
+
+
+def _parse_part(ctx: click.Context, param: click.Parameter, value: str) -> Part:
+    try:
+        return Part.parse(value)
+    except OneBevError as error:
+        raise click.BadParameter(str(error)) from None
+
+
+def build_options(command: Callable) -> Callable:
+    """Add the options every ``onebev-build`` subcommand shares."""
+    options = [
+        click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+                     help="Output folder: manifest.json and <split>/shard-NNNNN.h5."),
+        click.option("--splits", default=None, metavar="A,B",
+                     help="Comma-separated splits [default: every split of the dataset version]."),
+        click.option("--workers", type=click.IntRange(min=1), default=None,
+                     help="Worker processes [default: all cores]."),
+        click.option("--shard-size", type=click.IntRange(min=1), default=256, show_default=True,
+                     help="Frames per shard (the work unit of workers and --part)."),
+        click.option("--geometry", type=click.Choice(GEOMETRIES), default="paper", show_default=True,
+                     help="paper: the authors' stitching model; calibrated: full intrinsics + feathered blend."),
+        click.option("--codec", type=click.Choice(CODECS), default="jpeg", show_default=True,
+                     help="Panorama encoding."),
+        click.option("--quality", type=click.IntRange(1, 100), default=95, show_default=True,
+                     help="JPEG quality (for png: the zlib level, values above 9 mean 9)."),
+        click.option("--limit", type=click.IntRange(min=1), default=None,
+                     help="Only the first N frames of each split (a quick look)."),
+        click.option("--skip-bad", is_flag=True,
+                     help="Skip frames with a missing or corrupt input (listed in the manifest's 'skipped')."),
+        click.option("--part", default="0/1", show_default=True, callback=_parse_part, metavar="I/N",
+                     help="Build only the shards whose plan position is I mod N (0-based I), e.g. "
+                          "--part $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT."),
+        click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+                     help="Lookup-table cache [default: $ONEBEV_CACHE_DIR or ~/.cache/onebev/tables]."),
+        click.option("--manifest-only", is_flag=True,
+                     help="Only write manifest.json (once every part has finished)."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+@click.group()
+def main() -> None:
+    """Build a OneBEV benchmark: 600x9600 panoramas + BEV labels in HDF5 shards with a manifest.
+
+    Rerunning the same command resumes: complete shards are kept, incomplete ones rebuilt.
+    """
+
+
+@main.command("nuscenes")
+@click.option("--root", required=True, type=click.Path(path_type=Path), help="nuScenes data root.")
+@click.option("--version", default="v1.0-trainval", show_default=True,
+              help="v1.0-trainval, v1.0-mini or v1.0-test.")
+@click.option("--drivable-area", type=click.Choice(["layer", "segments"]), default="layer", show_default=True,
+              help="layer: the devkit's drivable_area layer (as released); segments: road_segment + lane (paper).")
+@build_options
+def nuscenes(root: Path, version: str, drivable_area: str, **common) -> None:
+    """nuScenes -> nuScenes-360 (6 map classes, the key frames of the chosen splits)."""
+    def source() -> DataSource:
+        from stitcher.sources.nuscenes import NuScenesSource  # imports the devkit (~1.5 s)
+
+        click.echo(f"loading nuScenes {version} tables from {root} ...", err=True)
+        return NuScenesSource(root, version, drivable_area=drivable_area)
+
+    _build(source, **common)
+
+
+@main.command("deepaccident")
+@click.option("--root", required=True, type=click.Path(path_type=Path),
+              help="DeepAccident data root (train.txt, val.txt, test.txt and the scenario-type folders).")
+@build_options
+def deepaccident(root: Path, **common) -> None:
+    """DeepAccident -> DeepAccident-360 (17 CARLA classes, every ego_vehicle frame; default splits train,val).
+
+    The rig follows --geometry: paper feeds the stitcher lidar_to_Camera_* as the authors do,
+    calibrated uses true camera->ego poses decomposed from the calib files.
+    """
+    def source() -> DataSource:
+        from stitcher.sources.deepaccident import DeepAccidentSource
+
+        return DeepAccidentSource(root, rig=common["geometry"])
+
+    _build(source, **common)
+
+
+def _build(make_source: Callable[[], DataSource], *, out: Path, splits: str | None, workers: int | None,
+           shard_size: int, geometry: str, codec: str, quality: int, limit: int | None, skip_bad: bool,
+           part: Part, cache_dir: Path | None, manifest_only: bool) -> None:
+    """Plan, build this part and print the summary; every OneBevError becomes a one-line error."""
+    try:
+        options = BuildOptions(geometry=geometry, codec=codec, quality=quality, shard_size=shard_size,
+                               limit=limit, skip_bad=skip_bad, part=part, cache_dir=cache_dir,
+                               **({"workers": workers} if workers else {}))
+        chosen = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
+        prepared = prepare_build(make_source(), out, options=options, splits=chosen)
+        if manifest_only:
+            write_manifest_only(prepared)
+            click.echo(f"wrote {prepared.out_dir / 'manifest.json'}")
+            return
+        click.echo(_plan_line(prepared), err=True)
+        with tqdm(total=prepared.todo_frames, unit="frame", dynamic_ncols=True, disable=None) as bar:
+            summary = run_build(prepared, progress=_FrameBar(bar))
+    except OneBevError as error:
+        raise click.ClickException(str(error)) from None
+    click.echo(format_summary(prepared, summary))
+
+
+class _FrameBar:
+    """:func:`run_build`'s progress callback drawn as a tqdm bar (frames/s, ETA), skipped frames in its postfix."""
+
+    def __init__(self, bar: tqdm):
+        self.bar = bar
+        self.skipped = 0
+
+    def __call__(self, built: int, skipped: int) -> None:
+        if skipped:
+            self.skipped += skipped
+            self.bar.set_postfix(skipped=self.skipped, refresh=False)
+        self.bar.update(built + skipped)
+
+
+def _plan_line(prepared: PreparedBuild) -> str:
+    part = prepared.options.part
+    scope = f"part {part.index}/{part.count}: " if part.count > 1 else ""
+    return (f"{scope}{len(prepared.shards)} shards planned, {len(prepared.kept)} already complete, "
+            f"{len(prepared.todo)} to build ({prepared.todo_frames} frames)")
+
+
+def format_summary(prepared: PreparedBuild, summary: BuildSummary) -> str:
+    """The end-of-build table: frames, scenes and skipped frames per split, then wall time and speed."""
+    rows = [("split", "frames", "scenes", "skipped", "shards")]
+    rows += [(name, str(s.frames), str(s.scenes), str(s.skipped), str(s.shards)) for name, s in summary.splits.items()]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(cell.rjust(w) if i else cell.ljust(w) for i, (cell, w) in enumerate(zip(row, widths)))
+             for row in rows]
+    lines.append(f"built {summary.built_frames} frames ({summary.skipped_frames} skipped) in "
+                 f"{summary.built_shards} shards, kept {summary.kept_shards}; "
+                 f"{summary.wall_s:.1f} s, {summary.frames_per_s:.1f} frames/s")
+    if summary.manifest_written:
+        lines.append(f"wrote {prepared.out_dir / 'manifest.json'}")
+    else:
+        lines.append(f"manifest not written yet: {summary.missing_shards} shards of other parts are not complete")
+    return "\n".join(lines)

@@ -1,0 +1,72 @@
+"""``onebev-predict``: a checkpoint's BEV map for one panorama, as a picture in the dataset palette."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import cv2
+import numpy as np
+import torch
+
+from onebev_model.checkpointing import load_checkpoint, rebuild_model
+from onebev_model.data import ShardDataset, to_network_input
+from onebev_model.training import pick_device
+from stitcher.errors import DataError, OneBevError
+from stitcher.preview import prediction_figure
+from stitcher.shards import read_manifest
+
+
+def _load_frame(pano: Path | None, data: Path | None, split: str, index: int | None,
+                input_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray | None, str, list[float] | None]:
+    """(panorama BGR, ground truth or None, a title, BEV range in metres or None) of the chosen input."""
+    if pano is not None:
+        image = cv2.imread(str(pano), cv2.IMREAD_COLOR)
+        if image is None:
+            raise DataError(f"--pano: {pano} is not a readable image")
+        return image, None, pano.name, None
+    if data is None or index is None:
+        raise OneBevError("give --pano FILE, or --data OUT with --index I (and --split S)")
+    dataset = ShardDataset.from_manifest(data, split, input_size)
+    if not 0 <= index < len(dataset):
+        raise OneBevError(f"--index: {index} is outside 0..{len(dataset) - 1} of split {split!r} in {data}")
+    image, truth = dataset.frame(index)
+    return image, truth, f"{split} frame {index}", read_manifest(data)["bev"]["range_m"]
+
+
+@click.command()
+@click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True,
+              help="RUN/best.pt or RUN/last.pt written by onebev-train")
+@click.option("--pano", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="a 360-degree panorama image (600x9600 like the shards', any size is resized)")
+@click.option("--data", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="shard folder: predict a stored frame and show its ground truth beside")
+@click.option("--split", default="val", show_default=True)
+@click.option("--index", type=int, default=None, help="frame number within the split")
+@click.option("--out", "out_path", type=click.Path(path_type=Path, dir_okay=False), required=True,
+              help="PNG to write")
+@click.option("--threshold", type=click.FloatRange(0, 1), default=0.5, show_default=True,
+              help="class probability from which a cell is drawn as that class")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+def main(checkpoint: Path, pano: Path | None, data: Path | None, split: str, index: int | None, out_path: Path,
+         threshold: float, device: str) -> None:
+    """Predict the BEV semantic map of one panorama with CHECKPOINT and draw it."""
+    try:
+        if (pano is None) == (data is None):
+            raise OneBevError("give exactly one of --pano FILE or --data OUT --index I")
+        saved = load_checkpoint(checkpoint)
+        input_size = tuple(saved["model_config"]["input_size"])
+        image, truth, title, range_m = _load_frame(pano, data, split, index, input_size)
+        torch_device = pick_device(device)
+        model = rebuild_model(saved).to(torch_device)
+        rgb = to_network_input(image, input_size)
+        batch = torch.from_numpy(rgb).permute(2, 0, 1)[None].float().to(torch_device)
+        with torch.no_grad():
+            probs = torch.sigmoid(model(batch).float())[0].cpu().numpy()
+        if truth is not None and truth.shape != probs.shape:
+            raise DataError(f"--data: labels of shape {truth.shape} do not match the predicted {probs.shape}")
+        prediction_figure(image, probs >= threshold, truth, saved["dataset"], saved["classes"], out_path,
+                          title=f"{checkpoint.name}: {title}", range_m=range_m)
+    except OneBevError as error:
+        raise click.ClickException(str(error)) from None
+    click.echo(f"wrote {out_path}")

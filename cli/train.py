@@ -1,0 +1,77 @@
+"""``onebev-train``: train OneBEV on a shard folder, alone or under ``torchrun``."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+from typing import TypeVar
+
+import click
+from tqdm import tqdm
+
+from onebev_model.train_config import PRESETS, apply_overrides, field_help, resolve
+from onebev_model.training import saved_config, train
+from stitcher.errors import OneBevError
+
+T = TypeVar("T")
+
+
+class BarReporter:
+    """Progress bars (loss, lr, it/s, ETA) that turn themselves off without a terminal."""
+
+    def __init__(self) -> None:
+        self._bar: tqdm | None = None
+
+    def progress(self, items: Iterable[T], total: int, description: str) -> Iterable[T]:
+        self._bar = tqdm(items, total=total, desc=description, dynamic_ncols=True, disable=None, leave=False)
+        return self._bar
+
+    def step(self, values: dict[str, float]) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.3g}", refresh=False)
+
+    def info(self, text: str) -> None:
+        tqdm.write(text)
+
+
+def _override_options(command):
+    """One ``--field-name TEXT`` flag per TrainConfig field; unset flags keep the preset's value."""
+    for name, text in reversed(field_help().items()):
+        command = click.option(f"--{name.replace('_', '-')}", name, default=None, metavar="VALUE",
+                               help=text)(command)
+    return command
+
+
+@click.command(context_settings={"max_content_width": 110})
+@click.option("--data", type=click.Path(path_type=Path, file_okay=False), required=True,
+              help="shard folder written by onebev-build (holds manifest.json)")
+@click.option("--config", "preset", default=None, metavar="NAME",
+              help=f"training preset: {', '.join(PRESETS)} (not needed with --resume)")
+@click.option("--out", "run_dir", type=click.Path(path_type=Path, file_okay=False), required=True,
+              help="run folder: config.json, last.pt, best.pt, metrics.jsonl, train_log.csv")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--resume", is_flag=True, help="continue exactly where RUN/last.pt stopped")
+@click.option("--pretrained", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="VMamba-T ImageNet checkpoint (vssmtiny_dp01_ckpt_epoch_292.pth) for the backbone")
+@_override_options
+def main(data: Path, preset: str | None, run_dir: Path, device: str, resume: bool, pretrained: Path | None,
+         **overrides: str | None) -> None:
+    """Train OneBEV on the shards in DATA, writing checkpoints and logs into RUN.
+
+    Multi-GPU: torchrun --nproc-per-node 4 $(which onebev-train) ... (batch size is per GPU).
+    """
+    given = {name: text for name, text in overrides.items() if text is not None}
+    try:
+        if resume:
+            cfg = apply_overrides(saved_config(run_dir), given)
+        elif preset is None:
+            raise OneBevError(f"--config: give a preset ({', '.join(PRESETS)}) or --resume")
+        else:
+            cfg = resolve(preset, given)
+        summary = train(data, run_dir, cfg, device=device, resume=resume, pretrained=pretrained,
+                        reporter=BarReporter())
+    except OneBevError as error:
+        raise click.ClickException(str(error)) from None
+    if summary:
+        click.echo(f"val mIoU@max {100 * summary['miou@max']:.1f} after epoch {summary['epoch']} "
+                   f"(prior baseline {100 * summary['prior_miou@max']:.1f}); checkpoints in {run_dir}")

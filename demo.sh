@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The whole OneBEV chain on the built-in synthetic data (run by `make demo`, after `make setup`):
+# synthesise nuScenes and DeepAccident roots -> build both benchmarks -> stats and pictures ->
+# a short training of the tiny model -> evaluation against the prior baseline -> a prediction picture.
+set -euo pipefail
+OUT=${1:-demo-out}
+BIN=.venv/bin
+mkdir -p "$OUT"
+step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
+
+step "1/7 synthesise a nuScenes root and a DeepAccident root"
+$BIN/onebev-synth nuscenes --out "$OUT/nuscenes-raw" --preview "$OUT/nuscenes-contact-sheet.png"
+$BIN/onebev-synth deepaccident --out "$OUT/deepaccident-raw" --image-size 800x450
+
+step "2/7 build nuScenes-360 and DeepAccident-360"
+$BIN/onebev-build nuscenes --root "$OUT/nuscenes-raw" --version v1.0-mini --out "$OUT/nuscenes360"
+$BIN/onebev-build deepaccident --root "$OUT/deepaccident-raw" --out "$OUT/deepaccident360"
+
+step "3/7 class statistics"
+$BIN/onebev-stats "$OUT/nuscenes360" --plot "$OUT/nuscenes360-stats.png"
+$BIN/onebev-stats "$OUT/deepaccident360"
+
+step "4/7 preview of one frame"
+$BIN/onebev-show "$OUT/nuscenes360" --split mini_val --index 0 --out "$OUT/nuscenes360-frame.png"
+
+step "5/7 train the tiny model (CPU)"
+$BIN/onebev-train --data "$OUT/nuscenes360" --config tiny --out "$OUT/run"
+
+step "6/7 evaluate against the prior baseline"
+$BIN/onebev-eval --data "$OUT/nuscenes360" --checkpoint "$OUT/run/best.pt" --split mini_val --baseline \
+    --json "$OUT/eval.json"
+
+step "7/7 prediction picture"
+$BIN/onebev-predict --checkpoint "$OUT/run/best.pt" --data "$OUT/nuscenes360" --split mini_val --index 0 \
+    --out "$OUT/prediction.png"
+
+printf '\nDemo outputs in %s/:\n' "$OUT"
+ls -1 "$OUT"/*.png "$OUT"/eval.json

@@ -1,0 +1,90 @@
+"""Training checkpoints: atomic writes, safe loading, RNG state capture, model rebuild.
+
+A checkpoint is a plain dict of tensors and JSON-able values (loadable with
+``torch.load(weights_only=True)``) with the keys ``model``, ``model_name``, ``model_config``,
+``train_config``, ``optimizer``, ``scheduler``, ``scaler``, ``epoch`` (epochs completed),
+``step`` (optimiser steps done), ``rng`` (one entry per process), ``best_miou``, ``classes``,
+``dataset`` and ``label_prior`` (each class's mean training mask, (C, X, Y) float32).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from onebev_model import OneBEV, ModelConfig
+from stitcher.errors import DataError, OneBevError
+
+
+def save_atomic(state: dict[str, Any], path: Path) -> None:
+    """Write ``state`` to ``path`` through a temporary file, so a crash never leaves a truncated one."""
+    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        torch.save(state, temporary)
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def copy_atomic(source: Path, target: Path) -> None:
+    """Copy ``source`` to ``target`` through a temporary file (best.pt from last.pt)."""
+    temporary = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    try:
+        shutil.copyfile(source, temporary)
+        os.replace(temporary, target)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def load_checkpoint(path: str | Path, option: str = "--checkpoint") -> dict[str, Any]:
+    """Read a checkpoint on the CPU; a missing or unreadable file raises naming it and the option."""
+    path = Path(path)
+    if not path.is_file():
+        raise OneBevError(f"{option}: no checkpoint at {path}")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many kinds for a damaged or foreign file
+        raise DataError(f"{path}: not a readable onebev checkpoint ({type(error).__name__}: {error})") from None
+    missing = {"model", "model_config", "classes"} - set(checkpoint if isinstance(checkpoint, dict) else ())
+    if missing:
+        raise DataError(f"{path}: not an onebev checkpoint (missing {', '.join(sorted(missing))})")
+    return checkpoint
+
+
+def rebuild_model(checkpoint: dict[str, Any]) -> OneBEV:
+    """The trained network, rebuilt from the checkpoint's own config and weights (CPU, eval mode)."""
+    model = OneBEV(ModelConfig(**checkpoint["model_config"]))
+    model.load_state_dict(checkpoint["model"])
+    return model.eval()
+
+
+def capture_rng() -> dict[str, Any]:
+    """This process's Python, numpy and torch (CPU and CUDA) generator states, as tensors and ints."""
+    kind, keys, position, has_gauss, gauss = np.random.get_state()
+    state = {
+        "python": random.getstate(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "position": position,
+                  "has_gauss": has_gauss, "gauss": gauss},
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng(state: dict[str, Any]) -> None:
+    """Inverse of :func:`capture_rng`."""
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    saved = state["numpy"]
+    keys = saved["keys"].numpy().astype(np.uint32)
+    np.random.set_state((saved["kind"], keys, saved["position"], saved["has_gauss"], saved["gauss"]))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

@@ -1,0 +1,174 @@
+"""Model configuration: one typed dataclass and the named presets built from it.
+
+Every architectural choice of OneBEV is a field here, so that ``dataclasses.asdict(config)`` (JSON-safe) is
+all a checkpoint needs to rebuild the same network. Defaults are the authors' nuScenes-360 configuration
+(VMamba-T backbone, 4 Mamba View Transformation layers, 200x200 BEV grid); see ``spec/model.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+NORMALIZATIONS = ("imagenet", "reference")
+
+
+def _pair(value: int | tuple[int, int] | list[int], field: str) -> tuple[int, int]:
+    """Accept ``n`` or ``(h, w)`` (a JSON list too) and return ``(h, w)``; reject anything else by name."""
+    if isinstance(value, int):
+        value = (value, value)
+    pair = tuple(value)
+    if len(pair) != 2 or not all(isinstance(v, int) and v > 0 for v in pair):
+        raise ValueError(f"model config: {field} must be a positive int or a pair of them, got {value!r}")
+    return pair  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Settings of one OneBEV network (images in, BEV logits out).
+
+    Sizes are in pixels (image), cells (BEV grid) or channels; the BEV grid is row-major, rows first.
+    """
+
+    num_classes: int = 6
+    """Map classes predicted per BEV cell (multi-label, one sigmoid each): 6 nuScenes-360, 17 DeepAccident-360."""
+    input_size: tuple[int, int] = (180, 3200)
+    """(H, W) of the panorama the data pipeline feeds in; the network itself accepts any size."""
+    normalization: str = "imagenet"
+    """``imagenet``: (x/255 - mean)/std, what the pretrained backbone expects. ``reference``: (x - mean)/std on
+    0..255 pixels with mean/std in 0..1 units, the authors' scale quirk (spec 5.1), for exact reproduction."""
+    pixel_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    """Per-channel RGB mean in 0..1 units."""
+    pixel_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    """Per-channel RGB standard deviation in 0..1 units."""
+
+    patch_size: int = 4
+    """Stride and kernel of the backbone's patch embedding convolution (pixels)."""
+    backbone_dim: int = 96
+    """Channels of backbone stage 0; stage i has ``backbone_dim * 2**i``."""
+    depths: tuple[int, ...] = (2, 2, 9, 2)
+    """VSS blocks per backbone stage; every stage but the last ends in a 2x patch merging."""
+    d_state: int = 16
+    """State size N of every selective scan."""
+    dt_rank: int | None = None
+    """Rank of the low-rank time-step projection; ``None`` = ceil(dim / 16) per block (VMamba's "auto")."""
+    ssm_ratio: float = 2.0
+    """Backbone SS2D inner width = ``ssm_ratio * dim``."""
+    d_conv: int = 3
+    """Kernel of the depthwise convolution in front of every SS2D scan."""
+    drop_path_rate: float = 0.1
+    """Backbone stochastic depth, linearly increasing from 0 over all blocks (VMamba's default; spec 5.5)."""
+
+    embed_dims: int = 128
+    """Channels of the neck output, the BEV queries and the view transformation."""
+    neck_hidden: int = 256
+    """Channels each backbone level is projected to before the neck's fusing 1x1 convolution."""
+    neck_levels: tuple[int, ...] = (1, 2, 3)
+    """Backbone stages the neck fuses; the output has the resolution of the first one."""
+
+    bev_size: tuple[int, int] = (200, 200)
+    """(rows, cols) of the BEV query grid the view transformation produces."""
+    output_size: tuple[int, int] | None = None
+    """(rows, cols) of the returned logits; ``None`` = ``bev_size``, otherwise bilinear upsampling."""
+    sampling_locations: int = 5
+    """P: reference points per BEV query, each with P offsets, so P*P image samples per query."""
+    mvt_layers: int = 4
+    """Number of Mamba View Transformation layers (sampling + VSSM each)."""
+    mvt_depth: int = 2
+    """VSS blocks in each MVT layer's VSSM."""
+    mvt_ssm_ratio: float = 1.0
+    """MVT SS2D inner width = ``mvt_ssm_ratio * embed_dims``."""
+    mvt_drop_path_rate: float = 0.2
+    """Stochastic depth inside each MVT VSSM, linear from 0 over its blocks."""
+
+    head_channels: tuple[int, ...] = (128, 64, 48, 48)
+    """Output channels of the head's conv-BN-ReLU layers (first 7x7, then 3x3) before the 1x1 classifier."""
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__  # frozen: normalise JSON lists to tuples once, here
+        set_(self, "input_size", _pair(self.input_size, "input_size"))
+        set_(self, "bev_size", _pair(self.bev_size, "bev_size"))
+        if self.output_size is not None:
+            set_(self, "output_size", _pair(self.output_size, "output_size"))
+        for name in ("pixel_mean", "pixel_std", "depths", "neck_levels", "head_channels"):
+            set_(self, name, tuple(getattr(self, name)))
+        self._validate()
+
+    def _validate(self) -> None:
+        if self.normalization not in NORMALIZATIONS:
+            raise ValueError(f"model config: normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
+        if len(self.pixel_mean) != 3 or len(self.pixel_std) != 3 or min(self.pixel_std) <= 0:
+            raise ValueError("model config: pixel_mean/pixel_std need 3 values, std > 0")
+        positive = ("num_classes", "patch_size", "backbone_dim", "d_state", "d_conv", "embed_dims", "neck_hidden",
+                    "sampling_locations", "mvt_layers", "mvt_depth")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"model config: {name} must be positive, got {getattr(self, name)!r}")
+        if not self.depths or min(self.depths) <= 0:
+            raise ValueError(f"model config: depths must be positive ints, got {self.depths!r}")
+        if not self.neck_levels or not all(0 <= i < len(self.depths) for i in self.neck_levels):
+            raise ValueError(f"model config: neck_levels {self.neck_levels!r} must index the {len(self.depths)} stages")
+        if self.embed_dims % 4:
+            # The sine encoding splits channels into (y, x) halves of interleaved (sin, cos) pairs.
+            raise ValueError(f"model config: embed_dims must be a multiple of 4, got {self.embed_dims}")
+        if self.dt_rank is not None and self.dt_rank <= 0:
+            raise ValueError(f"model config: dt_rank must be positive or None, got {self.dt_rank!r}")
+        if self.ssm_ratio <= 0 or self.mvt_ssm_ratio <= 0:
+            raise ValueError("model config: ssm_ratio and mvt_ssm_ratio must be positive")
+        if not 0 <= self.drop_path_rate < 1 or not 0 <= self.mvt_drop_path_rate < 1:
+            raise ValueError("model config: drop path rates must lie in [0, 1)")
+        if not self.head_channels or min(self.head_channels) <= 0:
+            raise ValueError(f"model config: head_channels must be positive ints, got {self.head_channels!r}")
+
+    @property
+    def stage_dims(self) -> tuple[int, ...]:
+        """Channels of each backbone stage (doubling per stage)."""
+        return tuple(self.backbone_dim * 2**i for i in range(len(self.depths)))
+
+    @property
+    def logits_size(self) -> tuple[int, int]:
+        """(rows, cols) of the logits ``model(images)`` returns."""
+        return self.output_size or self.bev_size
+
+    def rank_for(self, dim: int) -> int:
+        """Low-rank time-step projection size of an SS2D block of width ``dim``."""
+        return self.dt_rank or math.ceil(dim / 16)
+
+
+_PRESETS: dict[str, dict[str, Any]] = {
+    "onebev-nuscenes": {},
+    "onebev-deepaccident": {"num_classes": 17},
+    # Narrow and shallow, with a 50x50 grid upsampled to the dataset's 200x200 labels: trains on 2 CPU cores.
+    "onebev-tiny": {
+        "input_size": (64, 1024),
+        "backbone_dim": 16,
+        "depths": (1, 1, 2, 1),
+        "d_state": 8,
+        "ssm_ratio": 1.0,
+        "embed_dims": 32,
+        "neck_hidden": 48,
+        "bev_size": (50, 50),
+        "output_size": (200, 200),
+        "mvt_layers": 1,
+        "mvt_depth": 1,
+        "head_channels": (32, 32),
+    },
+}
+
+
+def list_presets() -> tuple[str, ...]:
+    """Names accepted by :func:`preset_config` and ``build_model``."""
+    return tuple(_PRESETS)
+
+
+def preset_config(name: str, **overrides: Any) -> ModelConfig:
+    """The preset ``name`` with some fields replaced; an unknown preset or field raises naming it."""
+    if name not in _PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; choose one of {', '.join(_PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise TypeError(f"unknown model config field(s) {', '.join(unknown)} for preset {name!r}")
+    return ModelConfig(**{**_PRESETS[name], **overrides})

@@ -1,0 +1,205 @@
+"""Training and evaluation samples read from the HDF5 shards (DESIGN.md section 4).
+
+A :class:`ShardDataset` indexes frames from the manifest's per-shard frame counts, so building it
+opens no HDF5 file: each DataLoader worker opens the shards it touches itself, after the fork
+(h5py handles must not cross a fork). A sample is the panorama decoded with cv2, resized to the
+network input with bilinear interpolation (as the reference pipeline does), converted to RGB, plus
+its BEV masks; :func:`collate` turns a list of samples into float tensors.
+
+BEV masks are ``bev[c, i, j]`` with i the lidar x index (left to right) and j the lidar y index
+(back to front); panorama column azimuths follow :func:`stitcher.panorama.column_azimuth`.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from stitcher.errors import DataError
+from stitcher.shards import ShardReader, manifest_shards, read_manifest
+
+
+def decode_panorama(encoded: bytes | np.ndarray, source: str) -> np.ndarray:
+    """Decode a JPEG/PNG panorama to (H, W, 3) uint8 BGR; ``source`` names it in the error."""
+    buffer = np.frombuffer(encoded, dtype=np.uint8) if isinstance(encoded, bytes) else encoded
+    image = cv2.imdecode(buffer, cv2.IMREAD_COLOR) if buffer.size else None
+    if image is None:
+        raise DataError(f"{source}: the panorama is not a decodable image")
+    return image
+
+
+def to_network_input(pano_bgr: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
+    """Resize a BGR panorama to ``input_size`` (H, W) with bilinear interpolation; (H, W, 3) uint8 RGB."""
+    height, width = input_size
+    if pano_bgr.shape[:2] != (height, width):
+        pano_bgr = cv2.resize(pano_bgr, (width, height), interpolation=cv2.INTER_LINEAR)
+    return cv2.cvtColor(pano_bgr, cv2.COLOR_BGR2RGB)
+
+
+def circular_shift(image: np.ndarray, bev: np.ndarray, quarter_turns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Turn the scene by ``quarter_turns`` x 90 degrees clockwise seen from above.
+
+    The panorama (H, W, 3) rolls by W/4 columns per quarter turn (content seen at azimuth theta
+    moves to theta + 90 degrees); the BEV (C, X, Y) rotates to match: the point (x, y) moves to
+    (y, -x), i.e. ``new[:, i, j] = old[:, X-1-j, i]``.
+    """
+    width = image.shape[1]
+    shifted = np.roll(image, quarter_turns * width // 4, axis=1)
+    rotated = np.rot90(bev, k=-quarter_turns, axes=(1, 2))
+    return np.ascontiguousarray(shifted), np.ascontiguousarray(rotated)
+
+
+def mirror(image: np.ndarray, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mirror the scene left-right: azimuth theta -> -theta in the panorama, x -> -x in the BEV.
+
+    Azimuth 0 lies between columns W/2 and W/2 + 1 (``column_azimuth``), so column k takes
+    column (W + 1 - k) mod W: a flip followed by a roll of 2 columns.
+    """
+    flipped = np.roll(image[:, ::-1], 2, axis=1)
+    return np.ascontiguousarray(flipped), np.ascontiguousarray(bev[:, ::-1, :])
+
+
+class ShardDataset(Dataset):
+    """Frames of one split, as ``{"image": (3, H, W) uint8 RGB, "bev": (C, X, Y) uint8, "index": int}``.
+
+    Augmentations (off by default) draw from a generator seeded by (seed, epoch, index), so a run
+    is reproducible whatever the worker count and resumes exactly; call :meth:`set_epoch`.
+    """
+
+    def __init__(
+        self,
+        shards: Sequence[tuple[Path, int]],
+        classes: Sequence[str],
+        input_size: tuple[int, int],
+        *,
+        shift_augment: bool = False,
+        mirror_augment: bool = False,
+        seed: int = 0,
+    ):
+        self.paths = [Path(path) for path, _ in shards]
+        self.classes = tuple(classes)
+        self.input_size = tuple(input_size)
+        self.shift_augment = shift_augment
+        self.mirror_augment = mirror_augment
+        self.seed = seed
+        self.epoch = 0
+        self._starts = np.cumsum([0] + [frames for _, frames in shards]).tolist()
+        self._readers: dict[int, ShardReader] = {}  # opened lazily, in the process that reads
+
+    @classmethod
+    def from_manifest(cls, data_dir: str | Path, split: str, input_size: tuple[int, int], **options) -> ShardDataset:
+        """The split ``split`` of the shard folder ``data_dir``; DataError names a missing file or split."""
+        manifest = read_manifest(data_dir)
+        paths = manifest_shards(manifest, data_dir, split)
+        frames = [entry["frames"] for entry in manifest["splits"][split]["shards"]]
+        return cls(list(zip(paths, frames)), manifest["classes"], input_size, **options)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch's augmentation draws (before the epoch's DataLoader iterator is made)."""
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self._starts[-1]
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """(shard number, frame within the shard) of a dataset index."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} out of range for {len(self)} frames")
+        shard = bisect.bisect_right(self._starts, index) - 1
+        return shard, index - self._starts[shard]
+
+    def __getitem__(self, index: int) -> dict[str, object]:
+        pano_bgr, bev = self.frame(index)
+        image = to_network_input(pano_bgr, self.input_size)
+        image, bev = self._augment(image, bev, index)
+        return {
+            "image": torch.from_numpy(image).permute(2, 0, 1),
+            "bev": torch.from_numpy(bev),
+            "index": index,
+        }
+
+    def frame(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """The stored frame as it is: (H, W, 3) uint8 BGR panorama and (C, X, Y) uint8 masks."""
+        shard, row = self.locate(index)
+        source = f"{self.paths[shard]} frame {row}"
+        encoded = self._read(shard, row, ShardReader.pano_bytes)
+        return decode_panorama(encoded, source), self.bev(index)
+
+    def bev(self, index: int) -> np.ndarray:
+        """Only the (C, X, Y) uint8 masks of a frame, without decoding its panorama."""
+        shard, row = self.locate(index)
+        bev = self._read(shard, row, ShardReader.bev)
+        if bev.ndim != 3 or bev.shape[0] != len(self.classes):
+            raise DataError(f"{self.paths[shard]} frame {row}: BEV label of shape {bev.shape}, "
+                            f"expected ({len(self.classes)}, X, Y)")
+        return bev
+
+    def mean_mask(self) -> np.ndarray:
+        """Per-pixel mean of every class's mask over the split, (C, X, Y) float32: the prior baseline."""
+        total = None
+        for index in range(len(self)):
+            bev = self.bev(index)
+            total = bev.astype(np.float64) if total is None else total + bev
+        if total is None:
+            raise DataError(f"no frames in {', '.join(map(str, self.paths)) or 'the split'}")
+        return (total / len(self)).astype(np.float32)
+
+    def _reader(self, shard: int) -> ShardReader:
+        # ShardReader reopens its file in a forked worker by itself; it only has to exist.
+        if shard not in self._readers:
+            self._readers[shard] = ShardReader(self.paths[shard])
+        return self._readers[shard]
+
+    def _read(self, shard: int, row: int, method: Callable[[ShardReader, int], Any]) -> Any:
+        """``method(reader, row)`` on the shard's reader; any failure re-raised naming the file and frame."""
+        try:
+            return method(self._reader(shard), row)
+        except DataError as error:
+            if f"frame {row}" in str(error):
+                raise
+            raise DataError(f"{error} (reading frame {row})") from error
+
+    def _augment(self, image: np.ndarray, bev: np.ndarray, index: int) -> tuple[np.ndarray, np.ndarray]:
+        if not (self.shift_augment or self.mirror_augment):
+            return image, bev
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        if self.shift_augment:
+            image, bev = circular_shift(image, bev, int(rng.integers(4)))
+        if self.mirror_augment and rng.random() < 0.5:
+            image, bev = mirror(image, bev)
+        return image, bev
+
+
+def collate(samples: Sequence[dict[str, object]]) -> dict[str, torch.Tensor]:
+    """Stack samples: images (B, 3, H, W) float32 on the 0..255 scale, bev (B, C, X, Y) float32 {0, 1}."""
+    return {
+        "image": torch.stack([s["image"] for s in samples]).float(),
+        "bev": torch.stack([s["bev"] for s in samples]).float(),
+        "index": torch.tensor([s["index"] for s in samples], dtype=torch.int64),
+    }
+
+
+def worker_init(_worker_id: int) -> None:
+    """DataLoader worker set-up: one cv2 thread per worker, as workers already run in parallel."""
+    cv2.setNumThreads(1)
+
+
+def worker_error_message(error: Exception) -> str:
+    """The original one-line message of an error re-raised from a DataLoader worker.
+
+    PyTorch re-raises a worker's exception with its whole traceback as the message; the user
+    needs only its last line, e.g. ``DataError: OUT/train/shard-00000.h5 frame 3: ...``.
+    """
+    lines = [line for line in str(error).splitlines() if line.strip()]
+    if len(lines) > 1 and "Traceback" in str(error):
+        last = lines[-1]
+        name, _, message = last.partition(": ")
+        return message if message and " " not in name else last
+    return str(error)

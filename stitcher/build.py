@@ -1,0 +1,488 @@
+"""The one build pipeline: a data source's planned frames -> HDF5 shards + manifest (DESIGN.md section 4).
+
+Stages, all driven by :func:`prepare_build` then :func:`run_build`:
+
+1. Plan before pixels: the source lists every frame of every split; frames are cut into shards of
+   ``shard_size`` (split, index in split, frame ids). The plan and a fingerprint of source, options
+   and frame ids are written to ``OUT/.build/plan.json``; a later run (a resume, or another
+   ``--part``) with a different fingerprint is refused instead of mixing two builds in one OUT.
+2. Part selection: the global ordinal of a shard is its position in the plan (splits in order);
+   part ``I/N`` (0-based I) builds the shards with ``ordinal % N == I``.
+3. Resume check: a shard is complete when its receipt ``OUT/.build/done/<split>-shard-NNNNN.json``
+   matches the plan and the shard file has the size the receipt records. Shard files appear only
+   by atomic rename, and receipts are written after the rename, so a killed build never leaves
+   anything that passes this check half-written.
+4. Workers build whole shards (decode x6 -> stitch -> encode -> label per frame), report each frame
+   to the parent for progress, commit the shard and write its receipt.
+5. Whichever run finds every planned shard complete writes ``manifest.json`` from the receipts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import queue
+import socket
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numba
+import numpy as np
+
+from stitcher.codec import decode_image, encode_panorama
+from stitcher.camera import Rig
+from stitcher.errors import DataError, OneBevError
+from stitcher.lut import get_lookup_table
+from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
+from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
+from stitcher.sources.base import DataSource, FrameRef
+
+GEOMETRIES = ("paper", "calibrated")
+CODECS = ("jpeg", "png")
+STATE_DIR = ".build"
+PLAN_FILE = "plan.json"
+RECEIPT_DIR = "done"
+
+Progress = Callable[[int, int], None]
+"""Progress callback: (frames built, frames skipped) since the previous call."""
+
+
+@dataclass(frozen=True)
+class Part:
+    """Part ``index`` of ``count`` disjoint parts of one build (0-based index, e.g. a SLURM array task)."""
+
+    index: int = 0
+    count: int = 1
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.index < self.count:
+            raise OneBevError(f"--part {self.index}/{self.count}: need 0 <= I < N")
+
+    @classmethod
+    def parse(cls, text: str) -> Part:
+        """``"I/N"`` -> Part(I, N); raises OneBevError naming ``--part`` otherwise."""
+        try:
+            index, count = (int(v) for v in text.split("/"))
+        except ValueError:
+            raise OneBevError(f"--part {text}: expected I/N with 0 <= I < N, e.g. 0/4") from None
+        return cls(index, count)
+
+    def selects(self, ordinal: int) -> bool:
+        return ordinal % self.count == self.index
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """Every user choice of a build. Only :meth:`content` (what ends up in the shards) is fingerprinted."""
+
+    geometry: str = "paper"
+    codec: str = "jpeg"
+    quality: int = 95
+    shard_size: int = 256
+    limit: int | None = None
+    skip_bad: bool = False
+    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    part: Part = Part()
+    cache_dir: Path | None = None
+
+    def __post_init__(self) -> None:
+        problems = {
+            "--geometry": self.geometry not in GEOMETRIES and f"choose from {', '.join(GEOMETRIES)}",
+            "--codec": self.codec not in CODECS and f"choose from {', '.join(CODECS)}",
+            "--quality": not 1 <= self.quality <= 100 and "must be in 1..100",
+            "--shard-size": self.shard_size < 1 and "must be at least 1",
+            "--limit": self.limit is not None and self.limit < 1 and "must be at least 1",
+            "--workers": self.workers < 1 and "must be at least 1",
+        }
+        for option, problem in problems.items():
+            if problem:
+                raise OneBevError(f"{option} {getattr(self, option[2:].replace('-', '_'))}: {problem}")
+
+    def content(self) -> dict[str, Any]:
+        """The options that change shard contents (part, workers, skip_bad and caching do not)."""
+        return {"geometry": self.geometry, "codec": self.codec, "quality": self.quality,
+                "shard_size": self.shard_size, "limit": self.limit}
+
+
+@dataclass(frozen=True, eq=False)
+class ShardPlan:
+    """One work unit: the frames of shard ``index`` of ``split``, at position ``ordinal`` of the plan."""
+
+    split: str
+    index: int
+    ordinal: int
+    frames: tuple[FrameRef, ...]
+    fingerprint: str
+
+    @property
+    def relpath(self) -> str:
+        return shard_relpath(self.split, self.index)
+
+    @property
+    def receipt_name(self) -> str:
+        return f"{self.split}-{Path(self.relpath).stem}.json"
+
+
+@dataclass(frozen=True)
+class Receipt:
+    """What a committed shard holds, written next to the plan after the shard's rename."""
+
+    file: str
+    fingerprint: str
+    frames: int
+    size: int
+    sha256: str
+    scenes: list[str]
+    skipped: list[dict[str, str]]
+
+
+@dataclass
+class PreparedBuild:
+    """A fixed plan plus the resume state of this part: what :func:`run_build` will do."""
+
+    source: DataSource
+    out_dir: Path
+    options: BuildOptions
+    splits: tuple[str, ...]
+    shards: list[ShardPlan]
+    todo: list[ShardPlan]
+    kept: list[ShardPlan]
+
+    @property
+    def todo_frames(self) -> int:
+        return sum(len(s.frames) for s in self.todo)
+
+
+@dataclass(frozen=True)
+class SplitSummary:
+    frames: int
+    scenes: int
+    skipped: int
+    shards: int
+
+
+@dataclass(frozen=True)
+class BuildSummary:
+    """Outcome of one run. Per-split counts cover every complete shard in OUT, not only this run's."""
+
+    splits: dict[str, SplitSummary]
+    built_frames: int
+    skipped_frames: int
+    built_shards: int
+    kept_shards: int
+    missing_shards: int
+    manifest_written: bool
+    wall_s: float
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.built_frames / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def _digest(payload: Any) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def plan_shards(frames_by_split: dict[str, list[FrameRef]], shard_size: int, base: str) -> list[ShardPlan]:
+    """Cut each split's frames into consecutive shards; ``base`` seeds every shard's fingerprint."""
+    shards: list[ShardPlan] = []
+    for split, frames in frames_by_split.items():
+        for index, start in enumerate(range(0, len(frames), shard_size)):
+            chunk = tuple(frames[start:start + shard_size])
+            fingerprint = _digest([base, split, index, [f.frame_id for f in chunk]])
+            shards.append(ShardPlan(split, index, len(shards), chunk, fingerprint))
+    return shards
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    """Write JSON to a temporary name and rename it into place (atomic on POSIX)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # Parts on several machines share OUT: the host keeps two equal PIDs from sharing a name.
+    tmp = path.with_name(f".{path.name}.tmp-{socket.gethostname()}-{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _source_entry(source: DataSource, splits: Sequence[str], options: BuildOptions) -> dict[str, Any]:
+    return {**source.describe(), "splits": list(splits), "limit": options.limit}
+
+
+def _check_plan(out_dir: Path, fingerprint: str, shards: list[ShardPlan]) -> None:
+    """Record the plan in OUT, or refuse if OUT already holds a different one."""
+    path = out_dir / STATE_DIR / PLAN_FILE
+    existing = _read_json(path)
+    if existing is not None and existing.get("fingerprint") != fingerprint:
+        raise DataError(f"{out_dir}: holds a build with other input or options "
+                        f"(plan {existing.get('fingerprint', '?')[:12]}, now {fingerprint[:12]}); "
+                        "use another --out or delete it")
+    if existing is None:
+        _write_json(path, {"fingerprint": fingerprint, "shards": [
+            {"file": s.relpath, "fingerprint": s.fingerprint, "frames": [f.frame_id for f in s.frames]}
+            for s in shards]})
+
+
+def _receipt(out_dir: Path, shard: ShardPlan) -> Receipt | None:
+    """The shard's receipt if the shard is complete and belongs to this plan, else None."""
+    record = _read_json(out_dir / STATE_DIR / RECEIPT_DIR / shard.receipt_name)
+    if not isinstance(record, dict) or record.get("fingerprint") != shard.fingerprint:
+        return None
+    try:
+        receipt = Receipt(**record)
+        complete = (out_dir / shard.relpath).stat().st_size == receipt.size
+    except (TypeError, OSError):
+        return None
+    return receipt if complete else None
+
+
+def _remove_stale_temporaries(out_dir: Path, shard: ShardPlan) -> None:
+    """Delete leftovers of a killed writer of this shard (never another part's live shard)."""
+    final = out_dir / shard.relpath
+    if final.parent.is_dir():
+        for path in final.parent.glob(f"{final.name}?*"):
+            path.unlink(missing_ok=True)
+    if final.exists():  # renamed into place but its receipt never written: rebuild it
+        final.unlink()
+
+
+def prepare_build(source: DataSource, out_dir: str | os.PathLike, *, options: BuildOptions,
+                  splits: Sequence[str] | None = None) -> PreparedBuild:
+    """Plan every shard, check OUT against the plan and find this part's incomplete shards.
+
+    Raises OneBevError for bad splits/options, an empty plan, or an OUT built with other options.
+    """
+    out = Path(out_dir).absolute()
+    chosen = tuple(splits) if splits else source.default_splits()
+    frames = source.plan(chosen, options.limit)
+    if not any(frames.values()):
+        raise DataError(f"{', '.join(chosen)}: no frames to build in these splits")
+    base = _digest([source.dataset, list(source.classes), _source_entry(source, chosen, options),
+                    options.content()])
+    shards = plan_shards(frames, options.shard_size, base)
+    _check_plan(out, _digest([s.fingerprint for s in shards]), shards)
+    mine = [s for s in shards if options.part.selects(s.ordinal)]
+    kept = [s for s in mine if _receipt(out, s) is not None]
+    todo = [s for s in mine if s not in kept]
+    return PreparedBuild(source, out, options, chosen, shards, todo, kept)
+
+
+# ---- worker side ---------------------------------------------------------------------------------
+
+class _Aborted(Exception):
+    """Another shard failed: stop this one (its writer removes the temporary file)."""
+
+
+@dataclass
+class _Worker:
+    """Per-process state: set once per worker by :func:`_init_worker`, or in-process for one worker."""
+
+    source: DataSource
+    out_dir: Path
+    options: BuildOptions
+    report: Progress | None = None
+    aborted: Callable[[], bool] | None = None
+
+    def frame(self, frame: FrameRef) -> tuple[bytes, np.ndarray]:
+        """One frame's encoded panorama and BEV label."""
+        images = [decode_image(path) for path in frame.image_paths]
+        table = get_lookup_table(frame.rig, self.options.geometry, cache_dir=self.options.cache_dir)
+        pano = encode_panorama(table.stitch(images), self.options.codec, self.options.quality)
+        return pano, self.source.labels(frame)
+
+    def shard(self, shard: ShardPlan) -> Receipt:
+        """Build, commit and receipt one shard; bad frames are skipped or abort it (see ``skip_bad``)."""
+        skipped: list[dict[str, str]] = []
+        scenes: list[str] = []
+        path = self.out_dir / shard.relpath
+        with ShardWriter(path, dataset=self.source.dataset, split=shard.split,
+                         classes=list(self.source.classes)) as writer:
+            for frame in shard.frames:
+                if self.aborted is not None and self.aborted():
+                    raise _Aborted
+                try:
+                    pano, bev = self.frame(frame)
+                except DataError as error:  # a missing/corrupt image or label of this frame
+                    if not self.options.skip_bad:
+                        raise DataError(str(error)) from None  # plain DataError: picklable across processes
+                    skipped.append({"frame_id": frame.frame_id, "reason": str(error)})
+                    self._report(0, 1)
+                    continue
+                writer.append(pano=pano, bev=bev, frame_id=frame.frame_id, scene=frame.scene,
+                              timestamp=frame.timestamp)
+                if not scenes or scenes[-1] != frame.scene:
+                    scenes.append(frame.scene)
+                self._report(1, 0)
+            sha256 = writer.commit()
+        receipt = Receipt(file=shard.relpath, fingerprint=shard.fingerprint,
+                          frames=len(shard.frames) - len(skipped), size=path.stat().st_size,
+                          sha256=sha256, scenes=scenes, skipped=skipped)
+        _write_json(self.out_dir / STATE_DIR / RECEIPT_DIR / shard.receipt_name, asdict(receipt))
+        return receipt
+
+    def _report(self, built: int, skipped: int) -> None:
+        if self.report is not None:
+            self.report(built, skipped)
+
+    def table(self, rig: Rig) -> None:
+        """Build (or load) a rig's lookup table so that later shards only read the disk cache."""
+        get_lookup_table(rig, self.options.geometry, cache_dir=self.options.cache_dir)
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(state: _Worker, events, abort) -> None:
+    global _WORKER
+    # One process per core already: threads inside a worker would only oversubscribe the cores.
+    cv2.setNumThreads(1)
+    numba.set_num_threads(1)
+    state.report = lambda built, skipped: events.put((built, skipped))
+    state.aborted = abort.is_set
+    _WORKER = state
+
+
+def _run_shard(shard: ShardPlan) -> Receipt:
+    return _WORKER.shard(shard)
+
+
+def _run_table(rig: Rig) -> None:
+    _WORKER.table(rig)
+
+
+# ---- parent side ---------------------------------------------------------------------------------
+
+def _distinct_rigs(shards: Iterable[ShardPlan]) -> list[Rig]:
+    rigs = {}
+    for shard in shards:
+        for frame in shard.frames:
+            rigs.setdefault(frame.rig.fingerprint(), frame.rig)
+    return list(rigs.values())
+
+
+def _run_pool(state: _Worker, todo: list[ShardPlan], workers: int, progress: Progress) -> None:
+    """Tables first (one worker per distinct rig), then shards; the first error aborts the rest."""
+    context = multiprocessing.get_context("forkserver")
+    # The fork server imports the heavy modules once; each worker then starts as a cheap fork.
+    context.set_forkserver_preload(["stitcher.build", type(state.source).__module__])
+    events, abort = context.Queue(), context.Event()
+
+    def drain() -> None:
+        while True:
+            try:
+                progress(*events.get_nowait())
+            except queue.Empty:
+                return
+
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
+                             initargs=(state, events, abort)) as pool:
+        for future in [pool.submit(_run_table, rig) for rig in _distinct_rigs(todo)]:
+            future.result()
+        pending: set[Future] = {pool.submit(_run_shard, shard) for shard in todo}
+        failure: BaseException | None = None
+        while pending:
+            done, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+            drain()
+            for future in done:
+                error = future.exception()
+                if error is not None and not isinstance(error, _Aborted) and failure is None:
+                    failure = error
+                    abort.set()
+                    for other in pending:
+                        other.cancel()
+        drain()
+    if failure is not None:
+        raise failure
+
+
+def run_build(prepared: PreparedBuild, *, progress: Progress | None = None) -> BuildSummary:
+    """Build this part's incomplete shards, then write the manifest if every shard is complete.
+
+    Raises the first bad frame's DataError unless ``skip_bad``; shards completed before it stay.
+    """
+    start = time.perf_counter()
+    options, out = prepared.options, prepared.out_dir
+    counts = [0, 0]
+
+    def count(built: int, skipped: int) -> None:
+        counts[0] += built
+        counts[1] += skipped
+        if progress is not None:
+            progress(built, skipped)
+
+    for shard in prepared.todo:
+        _remove_stale_temporaries(out, shard)
+    state = _Worker(prepared.source, out, options)
+    workers = min(options.workers, len(prepared.todo))
+    if workers > 1:
+        _run_pool(state, prepared.todo, workers, count)
+    else:  # in-process: no start-up cost, and the tables stay in this process's memory cache
+        state.report = count
+        for rig in _distinct_rigs(prepared.todo):
+            state.table(rig)
+        for shard in prepared.todo:
+            state.shard(shard)
+    receipts = {s.ordinal: _receipt(out, s) for s in prepared.shards}
+    missing = sum(r is None for r in receipts.values())
+    if missing == 0:
+        write_manifest(out, _manifest(prepared, receipts))
+    return BuildSummary(
+        splits=_split_summaries(prepared, receipts), built_frames=counts[0], skipped_frames=counts[1],
+        built_shards=len(prepared.todo), kept_shards=len(prepared.kept), missing_shards=missing,
+        manifest_written=missing == 0, wall_s=time.perf_counter() - start,
+    )
+
+
+def write_manifest_only(prepared: PreparedBuild) -> None:
+    """``--manifest-only``: write the manifest from the receipts; DataError if a shard is missing."""
+    receipts = {s.ordinal: _receipt(prepared.out_dir, s) for s in prepared.shards}
+    missing = [s.relpath for s in prepared.shards if receipts[s.ordinal] is None]
+    if missing:
+        raise DataError(f"{prepared.out_dir}: {len(missing)} of {len(prepared.shards)} shards are not "
+                        f"complete yet (first: {missing[0]})")
+    write_manifest(prepared.out_dir, _manifest(prepared, receipts))
+
+
+def _split_summaries(prepared: PreparedBuild, receipts: dict[int, Receipt | None]) -> dict[str, SplitSummary]:
+    """Per-split totals over the complete shards."""
+    summaries = {}
+    for split in prepared.splits:
+        done = [r for s in prepared.shards if s.split == split and (r := receipts[s.ordinal]) is not None]
+        summaries[split] = SplitSummary(
+            frames=sum(r.frames for r in done), scenes=len({scene for r in done for scene in r.scenes}),
+            skipped=sum(len(r.skipped) for r in done), shards=len(done))
+    return summaries
+
+
+def _manifest(prepared: PreparedBuild, receipts: dict[int, Receipt]) -> dict[str, Any]:
+    """The manifest of a build whose every shard is complete (``receipts`` has no None)."""
+    source, options = prepared.source, prepared.options
+    totals = _split_summaries(prepared, receipts)
+    splits = {
+        split: {"frames": totals[split].frames, "scenes": totals[split].scenes,
+                "shards": [{"file": receipts[s.ordinal].file, "frames": receipts[s.ordinal].frames,
+                            "sha256": receipts[s.ordinal].sha256} for s in prepared.shards if s.split == split]}
+        for split in prepared.splits
+    }
+    grid = source.bev_grid
+    return make_manifest(
+        dataset=source.dataset, classes=list(source.classes),
+        panorama={"height": PANO_HEIGHT, "width": PANO_WIDTH, "codec": options.codec,
+                  "quality": options.quality, "geometry": options.geometry},
+        bev={"size": list(grid.size), "resolution_m": grid.resolution_m, "range_m": list(grid.range_m)},
+        splits=splits,
+        skipped=[item for s in prepared.shards for item in receipts[s.ordinal].skipped],
+        source={**_source_entry(source, prepared.splits, options), "shard_size": options.shard_size},
+    )

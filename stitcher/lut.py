@@ -1,0 +1,414 @@
+"""Lookup tables: everything about stitching that depends only on the rig, built once and cached.
+
+A :class:`LookupTable` holds, for every panorama pixel, which cameras contribute, where each is
+sampled and with what weight, stored per camera segment (the panorama rectangle of the columns a
+camera covers; the back camera, which straddles the +-180 degree seam, has two). Pixels whose
+result depends on the image content (the paper geometry's border rule) are listed apart with their
+float sampling positions and recomputed exactly after the fast pass.
+
+Tables are cached in memory (a few, least recently used) and on disk as ``.npz`` files keyed by
+the rig fingerprint, geometry, panorama size and sphere radius, written to a temporary name and
+renamed so that processes racing on the same table never see a partial file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import threading
+import zipfile
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import cv2
+import numba
+import numpy as np
+
+from stitcher import geometry_calibrated, geometry_paper
+from stitcher.camera import Rig
+from stitcher.errors import CalibrationError, DataError
+from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, CameraSampling
+from stitcher.remap import (
+    BILINEAR, SUBPIXEL, WEIGHT_ONE, apply_border_rule, blend_rows, gather_blend_rows,
+    remap_segments,
+)
+
+METHODS = ("paper", "calibrated")
+KERNELS = ("cv2", "numba")
+TABLE_FORMAT = 1  # bump when the stored arrays or their meaning change: old cache files are ignored
+COARSE_STEP = 8  # columns between the samples that locate each camera's footprint
+MEMORY_CACHE_SIZE = 2  # tables kept per process (~60 MB each at 600 x 9600)
+_NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "coverage", "boxes",
+               "border_pixels", "border_starts", "border_cameras", "border_x", "border_y",
+               "border_weights")
+
+
+@dataclass(frozen=True, eq=False)
+class LookupTable:
+    """Per-rig stitching table for one geometry; :meth:`stitch` turns six images into a panorama.
+
+    Attributes:
+        names: camera names, C1..C6 (for error messages); sizes: (6, 2) image width, height.
+        segments: (n, 6) int64 rows of camera, first row, first column, rows, columns, offset.
+        map1, map2: flat cv2 fixed-point sampling maps of all segments ((total, 2) int16, (total,) uint16).
+        weights: (total,) uint16 normalised blend weights, WEIGHT_ONE = 1.
+        coverage: (H, W) uint8 number of cameras that contribute to each panorama pixel.
+        boxes: (6, 4) int32 source pixels taps may read (x_lo, y_lo, x_hi, y_hi), the border rule.
+        border_*: pixels recomputed by the border rule (flat pixel index; entry ranges; camera, float
+            source x, y and weight of each entry).
+    """
+
+    names: np.ndarray
+    sizes: np.ndarray
+    segments: np.ndarray
+    map1: np.ndarray
+    map2: np.ndarray
+    weights: np.ndarray
+    coverage: np.ndarray
+    boxes: np.ndarray
+    border_pixels: np.ndarray
+    border_starts: np.ndarray
+    border_cameras: np.ndarray
+    border_x: np.ndarray
+    border_y: np.ndarray
+    border_weights: np.ndarray
+
+    @property
+    def pano_size(self) -> tuple[int, int]:
+        """(height, width) of the panorama in pixels."""
+        return self.coverage.shape
+
+    @property
+    def samples(self) -> int:
+        """Number of bilinear samples per frame in the fast pass (all segments)."""
+        return len(self.map2)
+
+    def stitch(self, images: Sequence[np.ndarray | None], kernel: str = "cv2") -> np.ndarray:
+        """Six (H_i, W_i, 3) uint8 BGR images in C1..C6 order -> (H, W, 3) uint8 BGR panorama.
+
+        ``kernel`` picks the implementation (identical output): ``cv2`` (remap + numba blend, the
+        faster on one thread) or ``numba`` (fused gather + blend).
+
+        Raises:
+            DataError: naming the camera, when an image is missing or its size or type is wrong.
+        """
+        frames = tuple(self._checked(images))
+        out = np.empty(self.pano_size + (3,), dtype=np.uint8)
+        if kernel == "cv2":
+            samples = remap_segments(frames, self.segments, self.map1, self.map2)
+            blend_rows(samples, self.weights, self.segments, out, numba.get_num_threads())
+        elif kernel == "numba":
+            gather_blend_rows(frames, self.segments, self.map1, self.map2, self.weights, BILINEAR, out)
+        else:
+            raise ValueError(f"unknown stitch kernel {kernel!r} (choose from {', '.join(KERNELS)})")
+        if len(self.border_pixels):
+            apply_border_rule(frames, out, self.border_pixels, self.border_starts, self.border_cameras,
+                              self.border_x, self.border_y, self.border_weights, self.boxes)
+        return out
+
+    def _checked(self, images: Sequence[np.ndarray | None]) -> list[np.ndarray]:
+        """The images as C-contiguous uint8 arrays, after checking them against the cameras."""
+        if len(images) != len(self.names):
+            raise DataError(f"expected {len(self.names)} camera images (C1..C6), got {len(images)}")
+        checked = []
+        for name, (width, height), image in zip(self.names, self.sizes, images):
+            if image is None:
+                raise DataError(f"camera {name}: image is missing")
+            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+                raise DataError(f"camera {name}: expected an (H, W, 3) uint8 BGR image, got "
+                                f"{image.dtype} {image.shape}")
+            if image.shape[:2] != (height, width):
+                raise DataError(f"camera {name}: image is {image.shape[1]}x{image.shape[0]} but the "
+                                f"calibration is for {width}x{height}")
+            checked.append(np.ascontiguousarray(image))
+        return checked
+
+
+# ---- building -------------------------------------------------------------------------------------
+
+def _sampling(rig: Rig, method: str, index: int, pano_size: tuple[int, int], sphere_radius_m: float,
+              columns: np.ndarray) -> CameraSampling:
+    """The geometry's :class:`CameraSampling` of one camera over the given panorama columns."""
+    if method == "paper":
+        return geometry_paper.camera_sampling(rig, index, pano_size, columns)
+    return geometry_calibrated.camera_sampling(rig, index, pano_size, sphere_radius_m, columns)
+
+
+NO_SAMPLE, SURE, BORDER = 0, 1, 2
+
+
+@numba.njit(parallel=True, cache=True)
+def classify_samples(x: np.ndarray, y: np.ndarray, weight: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: SURE where every nonzero bilinear tap lies in ``box``, BORDER where some do
+    (the result then depends on pixel values), NO_SAMPLE where none does or the weight is 0.
+
+    Positions are snapped to cv2's 1/32 pixel grid first, as cv2.remap does, so a sample exactly on
+    a pixel centre reads one tap only.
+    """
+    height, width = x.shape
+    kind = np.zeros((height, width), dtype=np.uint8)
+    for r in numba.prange(height):
+        for c in range(width):
+            if not weight[r, c] > 0:
+                continue
+            all_in, any_in = True, True
+            for axis in range(2):
+                q = np.floor((x[r, c] if axis == 0 else y[r, c]) * SUBPIXEL + 0.5)
+                first = np.floor(q / SUBPIXEL)
+                second = first + 1 if q > first * SUBPIXEL else first
+                lo, hi = box[axis], box[axis + 2]
+                all_in = all_in and first >= lo and second <= hi
+                any_in = any_in and second >= lo and first <= hi
+            kind[r, c] = SURE if all_in else (BORDER if any_in else NO_SAMPLE)
+    return kind
+
+
+@dataclass
+class _Window:
+    """One camera segment while building: panorama rectangle and its float samples."""
+
+    camera: int
+    rows: slice
+    cols: slice
+    x: np.ndarray
+    y: np.ndarray
+    sure: np.ndarray  # (h, w) float32 weight of samples that never touch the border rule, else 0
+    weight: np.ndarray  # (h, w) float32 weight of every contributing sample (sure or border)
+
+
+def _runs(mask: np.ndarray) -> list[slice]:
+    """Maximal runs of True in a 1-D mask, as slices."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return [slice(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def _column_runs(rig: Rig, method: str, index: int, pano_size: tuple[int, int],
+                 sphere_radius_m: float) -> tuple[list[slice], tuple[int, int, int, int]]:
+    """Runs of panorama columns camera ``index`` may cover, from every ``COARSE_STEP``-th column,
+    and the camera's border-rule box.
+
+    Widened by a coarse step on each side, which is safe because a camera's footprint changes
+    smoothly from column to column; the exact coverage is found on these columns afterwards. Only
+    a fraction of the panorama is computed at full resolution, which keeps the build fast and small.
+    """
+    width = pano_size[1]
+    coarse = np.arange(0, width, COARSE_STEP)
+    sampling = _sampling(rig, method, index, pano_size, sphere_radius_m, coarse)
+    kind = classify_samples(sampling.x, sampling.y, sampling.weight, np.array(sampling.box, dtype=np.float64))
+    hit = np.zeros(width, dtype=bool)
+    hit[coarse[(kind != NO_SAMPLE).any(axis=0)]] = True
+    near = np.convolve(hit, np.ones(2 * COARSE_STEP + 1), mode="same") > 0
+    return _runs(near), sampling.box
+
+
+def _blocks(mask: np.ndarray) -> list[tuple[slice, slice]]:
+    """Bounding rectangles (rows, cols) of the maximal runs of columns where ``mask`` has a True."""
+    blocks = []
+    for cols in _runs(mask.any(axis=0)):
+        rows_used = np.flatnonzero(mask[:, cols].any(axis=1))
+        blocks.append((slice(int(rows_used[0]), int(rows_used[-1]) + 1), cols))
+    return blocks
+
+
+def _windows(index: int, sampling: CameraSampling, first_column: int) -> tuple[list[_Window], np.ndarray]:
+    """Split one camera's sampling of columns from ``first_column`` on into segments; also return
+    its border-rule mask over those columns."""
+    kind = classify_samples(sampling.x, sampling.y, sampling.weight, np.array(sampling.box, dtype=np.float64))
+    sure, border = kind == SURE, kind == BORDER
+    contributes = kind != NO_SAMPLE
+    windows = []
+    for block in _blocks(contributes):
+        rows, cols = block
+        windows.append(_Window(
+            camera=index, rows=rows, cols=slice(cols.start + first_column, cols.stop + first_column), x=sampling.x[block].copy(), y=sampling.y[block].copy(),
+            sure=np.where(sure[block], sampling.weight[block], 0).astype(np.float32),
+            weight=np.where(contributes[block], sampling.weight[block], 0).astype(np.float32),
+        ))
+    return windows, border
+
+
+def _fixed_weights(windows: list[_Window], pano_size: tuple[int, int]) -> list[np.ndarray]:
+    """Per window uint16 weights normalised per pixel to sum exactly WEIGHT_ONE where covered.
+
+    Each window gets round(WEIGHT_ONE * cumulative share) minus the same for the windows before
+    it, so the shares telescope to exactly WEIGHT_ONE (the last cumulative sum is bitwise the
+    total): constant images stitch to constants, and plain averages of up to six are exact.
+    """
+    total = np.zeros(pano_size, dtype=np.float32)
+    for win in windows:
+        total[win.rows, win.cols] += win.sure
+    total[total == 0] = 1.0
+    running = np.zeros(pano_size, dtype=np.float32)
+    rounded = np.zeros(pano_size, dtype=np.int32)
+    fixed = []
+    for win in windows:
+        block = (win.rows, win.cols)
+        running[block] += win.sure
+        now = np.rint(running[block] / total[block] * np.float32(WEIGHT_ONE)).astype(np.int32)
+        fixed.append((now - rounded[block]).astype(np.uint16))
+        rounded[block] = now
+    return fixed
+
+
+def _border_entries(windows: list[_Window], border: np.ndarray) -> dict[str, np.ndarray]:
+    """Every entry (sure or border) of every border-rule pixel, grouped by pixel."""
+    width = border.shape[1]
+    parts = []
+    for win in windows:
+        local = border[win.rows, win.cols] & (win.weight > 0)
+        r, c = np.nonzero(local)
+        flat = (r + win.rows.start) * width + (c + win.cols.start)
+        parts.append((flat, np.full(len(flat), win.camera), win.x[local], win.y[local], win.weight[local]))
+    flat, cams, xs, ys, ws = (np.concatenate(column) for column in zip(*parts))
+    order = np.argsort(flat, kind="stable")
+    pixels, starts = np.unique(flat[order], return_index=True)
+    return {
+        "border_pixels": pixels.astype(np.int64),
+        "border_starts": np.append(starts, len(flat)).astype(np.int64),
+        "border_cameras": cams[order].astype(np.int64),
+        "border_x": xs[order].astype(np.float64),
+        "border_y": ys[order].astype(np.float64),
+        "border_weights": ws[order].astype(np.float64),
+    }
+
+
+def build_lookup_table(rig: Rig, method: str = "paper", *, pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH),
+                       sphere_radius_m: float = geometry_calibrated.DEFAULT_SPHERE_RADIUS_M) -> LookupTable:
+    """Compute a table from the geometry (no caching; see :func:`get_lookup_table`)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown stitching geometry {method!r} (choose from {', '.join(METHODS)})")
+    pano_size = (int(pano_size[0]), int(pano_size[1]))
+    windows: list[_Window] = []
+    border = np.zeros(pano_size, dtype=bool)
+    boxes = []
+    for index in range(len(rig)):
+        runs, box = _column_runs(rig, method, index, pano_size, sphere_radius_m)
+        boxes.append(box)
+        for cols in runs:
+            sampling = _sampling(rig, method, index, pano_size, sphere_radius_m, np.arange(cols.start, cols.stop))
+            cam_windows, cam_border = _windows(index, sampling, cols.start)
+            windows += cam_windows
+            border[:, cols] |= cam_border
+    if not windows:
+        raise CalibrationError("no camera of the rig sees any panorama pixel")
+    border_entries = _border_entries(windows, border)
+    fixed = _fixed_weights(windows, pano_size)
+    coverage = np.zeros(pano_size, dtype=np.uint8)
+    for win, weights in zip(windows, fixed):
+        coverage[win.rows, win.cols] += (weights > 0) | (border[win.rows, win.cols] & (win.weight > 0))
+    return LookupTable(
+        names=np.array(rig.names),
+        sizes=np.array([(cam.width, cam.height) for cam in rig], dtype=np.int64),
+        coverage=coverage,
+        boxes=np.array(boxes, dtype=np.int64),
+        **_segments(windows, fixed),
+        **border_entries,
+    )
+
+
+def _segments(windows: list[_Window], fixed: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """Pack the fast-pass samples (normalised weight > 0) of all windows into flat segment arrays.
+
+    Consumes ``windows`` and ``fixed`` (emptied as it goes, to keep the peak memory low).
+    """
+    blocks = [_blocks(weights > 0) for weights in fixed]
+    total = sum((rows.stop - rows.start) * (cols.stop - cols.start) for bl in blocks for rows, cols in bl)
+    map1 = np.empty((total, 2), dtype=np.int16)
+    map2 = np.empty(total, dtype=np.uint16)
+    packed = np.empty(total, dtype=np.uint16)
+    segments, offset = [], 0
+    for win_blocks in blocks:
+        win, weights = windows.pop(0), fixed.pop(0)
+        for rows, cols in win_blocks:
+            keep = weights[rows, cols] > 0
+            h, w = keep.shape
+            span = slice(offset, offset + h * w)
+            m1, m2 = cv2.convertMaps(np.where(keep, win.x[rows, cols], 0), np.where(keep, win.y[rows, cols], 0),
+                                     cv2.CV_16SC2)
+            map1[span], map2[span] = m1.reshape(-1, 2), m2.reshape(-1)
+            packed[span] = weights[rows, cols].reshape(-1)
+            segments.append((win.camera, win.rows.start + rows.start, win.cols.start + cols.start, h, w, offset))
+            offset += h * w
+    return {"segments": np.array(segments, dtype=np.int64).reshape(-1, 6), "map1": map1, "map2": map2,
+            "weights": packed}
+
+
+# ---- caching --------------------------------------------------------------------------------------
+
+_memory: OrderedDict[tuple, LookupTable] = OrderedDict()
+_memory_lock = threading.Lock()
+
+
+def default_cache_dir() -> Path:
+    """``$ONEBEV_CACHE_DIR`` if set, else ``~/.cache/onebev/tables``."""
+    env = os.environ.get("ONEBEV_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "onebev" / "tables"
+
+
+def _cache_name(key: tuple) -> str:
+    fingerprint, method, (height, width), radius = key
+    radius_tag = "" if method == "paper" else ("-inf" if math.isinf(radius) else f"-r{radius:g}m")
+    return f"{method}-{fingerprint}-{height}x{width}{radius_tag}-v{TABLE_FORMAT}.npz"
+
+
+def save_table(table: LookupTable, path: Path) -> None:
+    """Write ``table`` to ``path`` atomically (temporary file in the same folder, then rename).
+
+    Raises:
+        DataError: naming the file when the cache folder cannot be written.
+    """
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(temporary, "wb") as handle:
+            np.savez(handle, **{f.name: getattr(table, f.name) for f in fields(table)})
+        os.replace(temporary, path)
+    except OSError as error:
+        raise DataError(f"{path}: cannot write the lookup table cache ({error.strerror or error})") from None
+    finally:
+        with contextlib.suppress(OSError):  # gone after the rename, or never created
+            temporary.unlink()
+
+
+def load_table(path: Path) -> LookupTable | None:
+    """Read a table written by :func:`save_table`; None if the file is absent or unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return LookupTable(**{name: data[name] for name in _NPZ_ARRAYS})
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+
+
+def get_lookup_table(
+    rig: Rig, method: str = "paper", *, pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH),
+    sphere_radius_m: float = geometry_calibrated.DEFAULT_SPHERE_RADIUS_M,
+    cache_dir: str | os.PathLike | None = None,
+) -> LookupTable:
+    """The table of ``rig`` for ``method`` ("paper" or "calibrated"), from memory, disk or built.
+
+    ``sphere_radius_m`` (metres, ``math.inf`` allowed) only affects ``calibrated``. ``cache_dir``
+    defaults to :func:`default_cache_dir`. A cache file that cannot be read is rebuilt and replaced.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown stitching geometry {method!r} (choose from {', '.join(METHODS)})")
+    pano_size = (int(pano_size[0]), int(pano_size[1]))
+    radius = float(sphere_radius_m) if method == "calibrated" else math.inf
+    key = (rig.fingerprint(), method, pano_size, radius)
+    with _memory_lock:
+        if key in _memory:
+            _memory.move_to_end(key)
+            return _memory[key]
+    path = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = path / _cache_name(key)
+    table = load_table(path)
+    if table is None:
+        table = build_lookup_table(rig, method, pano_size=pano_size, sphere_radius_m=radius)
+        save_table(table, path)
+    with _memory_lock:
+        _memory[key] = table
+        while len(_memory) > MEMORY_CACHE_SIZE:
+            _memory.popitem(last=False)
+    return table

@@ -1,0 +1,183 @@
+"""Per-frame stitching kernels: bilinear sampling of the six images through a lookup table + blend.
+
+A table stores, per camera segment (a panorama rectangle the camera covers), OpenCV fixed-point
+sampling maps (``map1`` int16 (x0, y0), ``map2`` uint16 fraction index in 1/32 pixel, what
+``cv2.convertMaps`` makes) and blend weights in units of 1/``WEIGHT_ONE``. ``WEIGHT_ONE`` = 65520 is
+divisible by 1..6, so the plain average of up to six cameras is exact and a constant colour stays
+constant. Two interchangeable kernels compute the same panorama:
+
+- ``cv2``: one ``cv2.remap`` per segment into a sample buffer, then a numba pass that blends rows;
+- ``numba``: one fused numba pass that gathers, interpolates and blends (no sample buffer).
+
+Pixels whose result depends on pixel values (the authors' border rule, see
+``stitcher.panorama.CameraSampling``) are recomputed afterwards by :func:`apply_border_rule`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numba
+import numpy as np
+
+WEIGHT_ONE = 65520
+SUBPIXEL = 32  # cv2.remap's 1/32 pixel grid (INTER_TAB_SIZE)
+_COEF_BITS = 15  # cv2.remap's fixed-point bilinear coefficients for 8-bit images
+# Segment row layout: camera, first panorama row, first column, rows, columns, offset in the flat arrays.
+SEG_CAMERA, SEG_ROW, SEG_COL, SEG_HEIGHT, SEG_WIDTH, SEG_OFFSET = range(6)
+
+
+def _bilinear_coefficients() -> np.ndarray:
+    """(1024, 4) int32 coefficients of cv2's 8-bit bilinear table, rows indexed by map2.
+
+    Each row sums to 2^15; like OpenCV, the rounding remainder goes to the largest coefficient.
+    """
+    frac = np.arange(SUBPIXEL) / SUBPIXEL
+    ay, ax = np.meshgrid(frac, frac, indexing="ij")
+    ax, ay = ax.ravel(), ay.ravel()
+    exact = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
+    coef = np.rint(exact * (1 << _COEF_BITS)).astype(np.int32)
+    rows = np.arange(len(coef))
+    coef[rows, exact.argmax(axis=1)] += (1 << _COEF_BITS) - coef.sum(axis=1)
+    return coef
+
+
+BILINEAR = _bilinear_coefficients()
+
+
+def remap_segments(images: Sequence[np.ndarray], segments: np.ndarray, map1: np.ndarray,
+                   map2: np.ndarray) -> np.ndarray:
+    """Bilinear samples of every segment with ``cv2.remap``: (total, 3) uint8, segment after segment."""
+    samples = np.empty((len(map2), 3), dtype=np.uint8)
+    for cam, _, _, height, width, offset in segments:
+        span = slice(offset, offset + height * width)
+        cv2.remap(images[cam], map1[span].reshape(height, width, 2), map2[span].reshape(height, width),
+                  cv2.INTER_LINEAR, dst=samples[span].reshape(height, width, 3),
+                  borderMode=cv2.BORDER_REPLICATE)
+    return samples
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def blend_rows(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray, out: np.ndarray,
+               bands: int) -> None:
+    """out[r, c] = sum over segments of weight * sample / WEIGHT_ONE, rounded; 0 where nothing covers.
+
+    Most pixels have one camera at full weight and are copied; only overlap pixels go through an
+    integer accumulator, which is reset at just the columns it touched. Rows are split into one
+    band per thread (``bands`` = numba's thread count) so each allocates its accumulator once.
+    """
+    height, width = out.shape[0], out.shape[1]
+    for band in numba.prange(bands):
+        acc = np.zeros((width, 3), dtype=np.int32)
+        touched = np.zeros(width, dtype=np.bool_)
+        shared = np.empty(width, dtype=np.int64)
+        for r in range(band * height // bands, (band + 1) * height // bands):
+            out[r] = 0
+            n_shared = 0
+            for s in range(segments.shape[0]):
+                row0, col0 = segments[s, SEG_ROW], segments[s, SEG_COL]
+                seg_h, seg_w = segments[s, SEG_HEIGHT], segments[s, SEG_WIDTH]
+                if r < row0 or r >= row0 + seg_h:
+                    continue
+                base = segments[s, SEG_OFFSET] + (r - row0) * seg_w
+                for c in range(seg_w):
+                    w = np.int32(weights[base + c])
+                    if w == WEIGHT_ONE:
+                        out[r, col0 + c, 0] = samples[base + c, 0]
+                        out[r, col0 + c, 1] = samples[base + c, 1]
+                        out[r, col0 + c, 2] = samples[base + c, 2]
+                    elif w:
+                        col = col0 + c
+                        if not touched[col]:
+                            touched[col] = True
+                            shared[n_shared] = col
+                            n_shared += 1
+                        for k in range(3):
+                            acc[col, k] += w * np.int32(samples[base + c, k])
+            for i in range(n_shared):
+                col = shared[i]
+                for k in range(3):
+                    out[r, col, k] = (acc[col, k] + WEIGHT_ONE // 2) // WEIGHT_ONE
+                    acc[col, k] = 0
+                touched[col] = False
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def gather_blend_rows(images: tuple, segments: np.ndarray, map1: np.ndarray, map2: np.ndarray,
+                      weights: np.ndarray, coef: np.ndarray, out: np.ndarray) -> None:
+    """The fused kernel: cv2.remap's 8-bit bilinear arithmetic (replicated border) and the blend."""
+    height, width = out.shape[0], out.shape[1]
+    half = 1 << (_COEF_BITS - 1)
+    for r in numba.prange(height):
+        acc = np.zeros((width, 3), dtype=np.int32)
+        for s in range(segments.shape[0]):
+            row0, col0 = segments[s, SEG_ROW], segments[s, SEG_COL]
+            seg_h, seg_w = segments[s, SEG_HEIGHT], segments[s, SEG_WIDTH]
+            if r < row0 or r >= row0 + seg_h:
+                continue
+            image = images[segments[s, SEG_CAMERA]]
+            last_x, last_y = image.shape[1] - 1, image.shape[0] - 1
+            base = segments[s, SEG_OFFSET] + (r - row0) * seg_w
+            for c in range(seg_w):
+                i = base + c
+                w = np.int32(weights[i])
+                if not w:
+                    continue
+                x0, y0 = np.int64(map1[i, 0]), np.int64(map1[i, 1])
+                xa, xb = min(max(x0, 0), last_x), min(max(x0 + 1, 0), last_x)
+                ya, yb = min(max(y0, 0), last_y), min(max(y0 + 1, 0), last_y)
+                f = map2[i]
+                c00, c01, c10, c11 = coef[f, 0], coef[f, 1], coef[f, 2], coef[f, 3]
+                for k in range(3):
+                    v = (c00 * np.int32(image[ya, xa, k]) + c01 * np.int32(image[ya, xb, k])
+                         + c10 * np.int32(image[yb, xa, k]) + c11 * np.int32(image[yb, xb, k]))
+                    acc[col0 + c, k] += w * min((v + half) >> _COEF_BITS, 255)
+        for c in range(width):
+            for k in range(3):
+                out[r, c, k] = (acc[c, k] + WEIGHT_ONE // 2) // WEIGHT_ONE
+
+
+@numba.njit(cache=True, nogil=True)
+def apply_border_rule(images: tuple, out: np.ndarray, pixels: np.ndarray, starts: np.ndarray,
+                      cameras: np.ndarray, xs: np.ndarray, ys: np.ndarray, weights: np.ndarray,
+                      boxes: np.ndarray) -> None:
+    """Recompute border pixels with the authors' float arithmetic and border rule.
+
+    Pixel ``pixels[p]`` (flat index r * W + c) has entries ``starts[p]:starts[p + 1]``: camera,
+    source x, y and weight. Each entry is sampled bilinearly on cv2's 1/32 grid in float, a tap
+    outside the camera's ``boxes`` row (x_lo, y_lo, x_hi, y_hi) reading -1; entries whose blue
+    channel comes out below 0 are dropped; the rest are averaged with their weights, rounded and
+    saturated (0 when none is left).
+    """
+    width = out.shape[1]
+    for p in range(pixels.shape[0]):
+        total = np.zeros(3)
+        weight_sum = 0.0
+        for e in range(starts[p], starts[p + 1]):
+            cam = cameras[e]
+            image = images[cam]
+            qx = np.floor(xs[e] * SUBPIXEL + 0.5)
+            qy = np.floor(ys[e] * SUBPIXEL + 0.5)
+            x0, y0 = int(np.floor(qx / SUBPIXEL)), int(np.floor(qy / SUBPIXEL))
+            fx, fy = qx / SUBPIXEL - x0, qy / SUBPIXEL - y0
+            value = np.zeros(3)
+            for dy in range(2):
+                wy = fy if dy else 1.0 - fy
+                yy = y0 + dy
+                for dx in range(2):
+                    w = (fx if dx else 1.0 - fx) * wy
+                    if w == 0.0:
+                        continue
+                    xx = x0 + dx
+                    inside = boxes[cam, 0] <= xx <= boxes[cam, 2] and boxes[cam, 1] <= yy <= boxes[cam, 3]
+                    for k in range(3):
+                        value[k] += w * (image[yy, xx, k] if inside else -1.0)
+            if value[0] >= 0.0:
+                weight_sum += weights[e]
+                for k in range(3):
+                    total[k] += weights[e] * value[k]
+        r, c = pixels[p] // width, pixels[p] % width
+        for k in range(3):
+            v = np.floor(total[k] / weight_sum + 0.5) if weight_sum > 0 else 0.0
+            out[r, c, k] = min(max(v, 0.0), 255.0)

@@ -1,0 +1,208 @@
+"""nuScenes as a data source of the build pipeline: the key frames of the chosen splits -> nuScenes-360.
+
+The devkit tables are loaded once, in the main process, by :class:`NuScenesSource`; the plan it
+returns carries everything a worker needs (absolute image paths, the calibrated rig, the LIDAR_TOP
+pose), so a pickled source that reaches a worker drops the tables and keeps only the root and
+options. Labels come from the map expansion rasterizer (``stitcher.sources.nuscenes_map``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from nuscenes.nuscenes import NuScenes
+from nuscenes.utils.splits import create_splits_scenes
+from pyquaternion import Quaternion
+
+from stitcher.camera import Rig
+from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
+from stitcher.errors import DataError
+from stitcher.sources.base import BevGrid, DataSource, FrameRef
+from stitcher.sources.nuscenes_map import rasterizer_for
+
+# Splits each release holds (DESIGN.md section 4 names only these five).
+VERSION_SPLITS = {
+    "v1.0-trainval": ("train", "val"),
+    "v1.0-mini": ("mini_train", "mini_val"),
+    "v1.0-test": ("test",),
+}
+TABLES = (
+    "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
+    "log", "scene", "sample", "sample_data", "sample_annotation", "map",
+)
+LIDAR_CHANNEL = "LIDAR_TOP"
+NUSCENES_BEV = BevGrid(size=(200, 200), resolution_m=0.5, range_m=(-50.0, 50.0, -50.0, 50.0))
+
+
+def _pose_matrix(record: Mapping[str, Any]) -> np.ndarray:
+    """4x4 homogeneous transform of a nuScenes ``translation`` + ``rotation`` (w, x, y, z) record."""
+    matrix = np.eye(4)
+    matrix[:3, :3] = Quaternion(record["rotation"]).rotation_matrix
+    matrix[:3, 3] = record["translation"]
+    return matrix
+
+
+def _check_layout(root: Path, version: str) -> None:
+    """Raise DataError naming the first missing piece of ``<root>/<version>/<table>.json``."""
+    if version not in VERSION_SPLITS:
+        raise DataError(f"--version {version}: unknown nuScenes version (choose from {', '.join(VERSION_SPLITS)})")
+    if not root.is_dir():
+        raise DataError(f"--root {root}: not a directory")
+    table_root = root / version
+    if not table_root.is_dir():
+        found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
+        raise DataError(f"{table_root}: no such version folder (found: {', '.join(found) or 'none'})")
+    for table in TABLES:
+        if not (table_root / f"{table}.json").is_file():
+            raise DataError(f"{table_root / f'{table}.json'}: missing nuScenes table")
+
+
+def _unreadable_table(table_root: Path) -> Path | None:
+    """The first table JSON that does not parse (only called after the devkit failed to load)."""
+    for table in TABLES:
+        path = table_root / f"{table}.json"
+        try:
+            with open(path, encoding="utf-8") as handle:
+                json.load(handle)
+        except (OSError, ValueError):
+            return path
+    return None
+
+
+def _load_devkit(root: Path, version: str) -> NuScenes:
+    """``NuScenes(version, root)`` with its failures turned into one-line DataErrors."""
+    try:
+        return NuScenes(version=version, dataroot=str(root), verbose=False)
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AssertionError) as error:
+        culprit = _unreadable_table(root / version) or root / version
+        detail = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise DataError(f"{culprit}: nuScenes tables do not load ({detail})") from None
+
+
+class _RigPool:
+    """One :class:`Rig` object per distinct calibration, so lookup tables are keyed once per rig."""
+
+    def __init__(self) -> None:
+        self._by_tokens: dict[tuple, Rig] = {}
+        self._by_fingerprint: dict[str, Rig] = {}
+
+    def get(self, nusc, cameras: Sequence[Mapping[str, Any]]) -> Rig:
+        """The rig of six camera ``sample_data`` records (C1..C6), from their calibrated_sensor rows."""
+        key = tuple((sd["calibrated_sensor_token"], sd["width"], sd["height"]) for sd in cameras)
+        if key not in self._by_tokens:
+            records = {c: nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+                       for c, sd in zip(NUSCENES_CAMERAS, cameras)}
+            sizes = {c: (sd["width"], sd["height"]) for c, sd in zip(NUSCENES_CAMERAS, cameras)}
+            rig = Rig.from_nuscenes(records, sizes)
+            # Scenes of one log repeat the same calibration under new tokens: share one object.
+            self._by_tokens[key] = self._by_fingerprint.setdefault(rig.fingerprint(), rig)
+        return self._by_tokens[key]
+
+
+class NuScenesSource(DataSource):
+    """The nuScenes-360 benchmark: six-camera key frames of a nuScenes root plus map labels.
+
+    Args:
+        root: nuScenes data root (holds ``<version>/``, ``samples/``, ``maps/expansion/``).
+        version: ``v1.0-trainval``, ``v1.0-mini`` or ``v1.0-test``.
+        drivable_area: ``layer`` (the devkit's drivable_area layer, as the released dataset) or
+            ``segments`` (road_segment + lane, as the paper's text).
+
+    Raises:
+        DataError: naming the missing or unreadable folder/table.
+    """
+
+    dataset = "nuscenes-360"
+    classes = NUSCENES_CLASSES
+    bev_grid = NUSCENES_BEV
+
+    def __init__(self, root: str | os.PathLike, version: str, *, drivable_area: str = "layer"):
+        if drivable_area not in NUSCENES_CLASS_LAYERS:
+            raise DataError(f"--drivable-area {drivable_area}: choose from {', '.join(NUSCENES_CLASS_LAYERS)}")
+        self.root = Path(root).absolute()
+        self.version = version
+        self.drivable_area = drivable_area
+        _check_layout(self.root, version)
+        self._nusc = _load_devkit(self.root, version)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Workers only rasterise labels: never ship the (GB-sized on trainval) tables to them.
+        return {**self.__dict__, "_nusc": None}
+
+    def default_splits(self) -> tuple[str, ...]:
+        return VERSION_SPLITS[self.version]
+
+    def plan(self, splits: Sequence[str], limit: int | None = None) -> dict[str, list[FrameRef]]:
+        """Key frames of each split, scenes in the split's order and samples in time order.
+
+        Raises DataError for a split the version lacks, a key frame without all six cameras and
+        LIDAR_TOP, or a map expansion file missing for a location in use.
+        """
+        if self._nusc is None:
+            raise DataError("NuScenesSource.plan() needs the tables, which are not shipped to workers")
+        scene_names = create_splits_scenes()
+        for split in splits:
+            if split not in self.default_splits():
+                raise DataError(f"--splits {split}: not a split of {self.version} "
+                                f"(choose from {', '.join(self.default_splits())})")
+        scenes_by_name = {scene["name"]: scene for scene in self._nusc.scene}
+        samples_by_scene: dict[str, list[dict]] = defaultdict(list)
+        for sample in self._nusc.sample:
+            samples_by_scene[sample["scene_token"]].append(sample)
+        rigs = _RigPool()
+        plan: dict[str, list[FrameRef]] = {}
+        for split in splits:
+            frames: list[FrameRef] = []
+            for name in scene_names[split]:
+                scene = scenes_by_name.get(name)
+                if scene is None:
+                    continue  # a root may hold part of a split (mini, a partial download)
+                location = self._nusc.get("log", scene["log_token"])["location"]
+                for sample in sorted(samples_by_scene[scene["token"]], key=lambda s: s["timestamp"]):
+                    frames.append(self._frame(split, name, location, sample, rigs))
+                    if limit is not None and len(frames) >= limit:
+                        break
+                if limit is not None and len(frames) >= limit:
+                    break
+            plan[split] = frames
+        self._check_maps({frame.label_key[0] for frames in plan.values() for frame in frames})
+        return plan
+
+    def _frame(self, split: str, scene: str, location: str, sample: dict, rigs: _RigPool) -> FrameRef:
+        """One key frame's FrameRef, its rig taken from ``rigs``."""
+        missing = [c for c in (*NUSCENES_CAMERAS, LIDAR_CHANNEL) if c not in sample["data"]]
+        if missing:
+            raise DataError(f"{self.root / self.version / 'sample_data.json'}: sample {sample['token']} "
+                            f"has no key frame for {', '.join(missing)}")
+        cams = [self._nusc.get("sample_data", sample["data"][c]) for c in NUSCENES_CAMERAS]
+        rig = rigs.get(self._nusc, cams)
+        lidar = self._nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
+        lidar2global = (_pose_matrix(self._nusc.get("ego_pose", lidar["ego_pose_token"]))
+                        @ _pose_matrix(self._nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])))
+        return FrameRef(
+            split=split, frame_id=sample["token"], scene=scene, timestamp=int(sample["timestamp"]),
+            image_paths=tuple(str(self.root / sd["filename"]) for sd in cams), rig=rig,
+            label_key=(location, tuple(map(tuple, lidar2global.tolist()))),
+        )
+
+    def _check_maps(self, locations: set[str]) -> None:
+        for location in sorted(locations):
+            path = self.root / "maps" / "expansion" / f"{location}.json"
+            if not path.is_file():
+                raise DataError(f"{path}: missing nuScenes map expansion file for location {location}")
+
+    def labels(self, frame: FrameRef) -> np.ndarray:
+        """(6, 200, 200) uint8 map label of the frame's 100 m patch around LIDAR_TOP (DESIGN.md section 3)."""
+        location, lidar2global = frame.label_key
+        return rasterizer_for(str(self.root), location, self.drivable_area).labels(np.asarray(lidar2global))
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": "nuscenes", "root": str(self.root), "version": self.version,
+                "drivable_area": self.drivable_area, "devkit": f"nuscenes-devkit {metadata.version('nuscenes-devkit')}"}

@@ -1,0 +1,297 @@
+"""nuScenes-360 BEV labels from the map expansion: the devkit's ``get_map_mask``, fixed and fast.
+
+The label of a frame is the devkit's map mask of a 100 m x 100 m patch centred on LIDAR_TOP and turned
+with the lidar's yaw (DESIGN.md section 3), one channel per class of ``NUSCENES_CLASSES``; a class made of
+several map layers (``divider``, ``drivable_area`` with ``segments``) is the OR of their masks.
+
+Three things differ from calling the devkit directly; none changes a mask the devkit can draw:
+
+* nuscenes-devkit 1.2.0 crashes on Shapely 2 when a line leaves and re-enters the patch (the clipped
+  line is a ``MultiLineString``, which Shapely 2 no longer iterates); :func:`patch_devkit_multilinestring`
+  fixes ``NuScenesMapExplorer.mask_for_lines``.
+* the devkit rebuilds and clips every record of a layer for every patch, which costs about half a second
+  per frame on a city map. :class:`MapRasterizer` builds each layer's geometries and an STRtree once and
+  keeps only the records whose bounding box meets the patch's bounding box (a superset of those that
+  intersect it). On those, in the devkit's record order, it runs the devkit's own sequence of operations
+  (the same shapely clips and ``shapely.affinity`` calls, batched over all pieces of a layer, then the
+  fills and polylines of ``mask_for_polygons`` / fixed ``mask_for_lines`` with the same vertex rounding,
+  piece after piece), so the masks are the same bits; the tests and the bench compare them with the devkit.
+* a polygon whose edge lies exactly on the patch edge clips to a line or a mixed collection, on which the
+  devkit raises ``AttributeError``; only the clip's polygonal parts are kept.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import shapely
+from nuscenes.map_expansion import map_api
+from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
+from shapely import affinity
+from shapely.geometry import LineString, MultiPolygon, Polygon
+
+from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
+from stitcher.errors import DataError
+
+PATCH_SIZE_M = (100.0, 100.0)
+CANVAS = (200, 200)
+PatchBox = tuple[float, float, float, float]
+_POLYGON, _MULTIPOLYGON = 3, 6  # shapely.get_type_id codes
+
+
+def lidar_patch(lidar2global: np.ndarray, *, patch_size_m: tuple[float, float] = PATCH_SIZE_M
+                ) -> tuple[PatchBox, float]:
+    """The devkit's ``patch_box`` and ``patch_angle`` for a LIDAR_TOP pose.
+
+    Args:
+        lidar2global: (4, 4) lidar -> global transform (ego2global @ lidar2ego), metres.
+        patch_size_m: (height, width) of the patch in metres.
+
+    Returns:
+        ``((x, y, height, width), angle)``: the lidar origin in global metres, and the yaw in degrees of
+        the lidar x-axis in the global frame (counter-clockwise from global x). Roll and pitch are ignored.
+    """
+    pose = np.asarray(lidar2global, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"lidar2global must be a finite (4, 4) matrix, got shape {pose.shape}")
+    x_axis = pose[:3, 0]
+    angle = math.degrees(math.atan2(x_axis[1], x_axis[0]))
+    return (float(pose[0, 3]), float(pose[1, 3]), *map(float, patch_size_m)), angle
+
+
+def _vertex_arrays(geoms: np.ndarray, to_pixels) -> list[np.ndarray]:
+    """The vertices of each of ``geoms`` as an (n, 2) integer array, read out and converted in one go.
+
+    ``to_pixels`` maps the stacked float64 coordinates to the int32 pixels the devkit draws with.
+    """
+    if len(geoms) == 0:
+        return []
+    splits = np.cumsum(shapely.get_num_coordinates(geoms))[:-1]
+    return np.split(to_pixels(shapely.get_coordinates(geoms)), splits)
+
+
+def _draw_lines(lines: np.ndarray, mask: np.ndarray) -> None:
+    """Draw LineStrings (or Points) into ``mask`` exactly as the devkit draws one line.
+
+    Vertices truncated to int32, open polylines, value 1, thickness 2 px; drawing value 1 is a union,
+    so one ``cv2.polylines`` call for all lines equals one call per line.
+    """
+    arrays = _vertex_arrays(lines, lambda coords: coords.astype(np.int32))
+    if arrays:
+        cv2.polylines(mask, arrays, False, 1, 2)
+
+
+def _mask_for_lines(lines: LineString, mask: np.ndarray) -> np.ndarray:
+    """Shapely 2 proof ``NuScenesMapExplorer.mask_for_lines``: each part drawn as the devkit draws a line."""
+    _draw_lines(shapely.get_parts(lines), mask)
+    return mask
+
+
+def _fill_polygons(pieces: np.ndarray, mask: np.ndarray) -> None:
+    """The devkit's ``mask_for_polygons`` on each MultiPolygon of ``pieces`` in turn.
+
+    Per piece, as the devkit: its exterior rings, vertices rounded to int32, filled with 1, then its holes
+    filled with 0. The order matters (a later piece's hole erases an earlier piece), so only the ring
+    extraction is batched.
+    """
+    polygons, piece_of_polygon = shapely.get_parts(pieces, return_index=True)
+    rings, polygon_of_ring = shapely.get_rings(polygons, return_index=True)
+    arrays = _vertex_arrays(rings, lambda coords: coords.round().astype(np.int32))
+    exterior = np.r_[True, polygon_of_ring[1:] != polygon_of_ring[:-1]]  # each polygon's first ring
+    piece_of_ring = piece_of_polygon[polygon_of_ring]
+    bounds = np.searchsorted(piece_of_ring, np.arange(len(pieces) + 1))
+    for start, stop in zip(bounds[:-1], bounds[1:]):
+        cv2.fillPoly(mask, [arrays[r] for r in range(start, stop) if exterior[r]], 1)
+        holes = [arrays[r] for r in range(start, stop) if not exterior[r]]
+        if holes:
+            cv2.fillPoly(mask, holes, 0)
+
+
+def patch_devkit_multilinestring() -> None:
+    """Make the devkit draw clipped lines that fall apart into several pieces (idempotent).
+
+    Shapely 2 made ``MultiLineString`` non-iterable, so nuscenes-devkit 1.2.0's ``mask_for_lines``
+    raises ``TypeError`` as soon as a divider leaves and re-enters a patch.
+    """
+    NuScenesMapExplorer.mask_for_lines = staticmethod(_mask_for_lines)
+
+
+def _batched(transform, pieces: np.ndarray, *args, **kwargs) -> np.ndarray:
+    """A ``shapely.affinity`` function applied to every geometry of ``pieces`` in one call.
+
+    The affinity functions compute each output coordinate from its own input coordinate only, so
+    transforming one GeometryCollection of all pieces gives every piece bit for bit what one call per
+    piece gives, without the per-call Python overhead.
+    """
+    if len(pieces) == 0:
+        return pieces
+    return shapely.get_parts(transform(shapely.geometrycollections(pieces), *args, **kwargs))
+
+
+def _polygonal(pieces: np.ndarray) -> np.ndarray:
+    """Clipped polygons without the lines and points where they only touch the patch edge.
+
+    The devkit raises ``AttributeError`` on such a zero-area or mixed clip (a polygon edge lying exactly
+    on the patch edge); a Polygon or MultiPolygon, all the devkit can draw, passes unchanged.
+    """
+    out = pieces.copy()
+    types = shapely.get_type_id(pieces)
+    for k in np.flatnonzero((types != _POLYGON) & (types != _MULTIPOLYGON)):
+        out[k] = MultiPolygon([part for part in shapely.get_parts(pieces[k]) if part.geom_type == "Polygon"])
+    return out
+
+
+def _as_multipolygons(pieces: np.ndarray) -> np.ndarray:
+    """Polygons wrapped as one-part MultiPolygons, as the devkit wraps them before clipping and drawing."""
+    single = shapely.get_type_id(pieces) == _POLYGON
+    out = pieces.copy()
+    if single.any():
+        out[single] = shapely.multipolygons(pieces[single], indices=np.arange(int(single.sum())))
+    return out
+
+
+def _clip(pieces: np.ndarray, patch: Polygon, is_polygon: bool) -> np.ndarray:
+    """The non-empty parts of ``pieces`` inside ``patch`` (polygonal parts only for a polygon layer)."""
+    clipped = shapely.intersection(pieces, patch)
+    if is_polygon:
+        clipped = _polygonal(clipped)
+    return clipped[~shapely.is_empty(clipped)]
+
+
+class _LayerIndex:
+    """One map layer's geometries in the devkit's record order, with an STRtree over them.
+
+    Holds exactly the geometries the devkit's ``_get_layer_polygon`` / ``_get_layer_line`` would clip:
+    every polygon of every ``drivable_area`` record, the valid polygon of each other polygon record,
+    the non-empty line of each line record.
+    """
+
+    def __init__(self, nusc_map: NuScenesMap, layer: str):
+        self.layer = layer
+        self.is_polygon = layer in nusc_map.non_geometric_polygon_layers
+        records = getattr(nusc_map, layer)
+        explorer = nusc_map.explorer
+        if layer == "drivable_area":
+            geoms = [explorer.extract_polygon(token) for record in records for token in record["polygon_tokens"]]
+        elif self.is_polygon:
+            geoms = [p for p in (explorer.extract_polygon(r["polygon_token"]) for r in records) if p.is_valid]
+        else:
+            geoms = [g for g in (explorer.extract_line(r["line_token"]) for r in records) if not g.is_empty]
+        self.geoms = np.array(geoms, dtype=object)
+        self.tree = shapely.STRtree(self.geoms)
+
+    def patch_geometry(self, patch: Polygon, patch_box: PatchBox, patch_angle: float) -> np.ndarray:
+        """The devkit's ``get_map_geom`` for this layer: records clipped, turned by -angle, centred on 0.
+
+        Args:
+            patch: the rotated patch polygon in global metres (``get_patch_coord(patch_box, angle)``).
+            patch_box: (x, y, height, width), global metres.
+            patch_angle: degrees.
+        """
+        # Envelope overlap is necessary for a non-empty intersection, so nothing the devkit keeps is lost;
+        # sorting keeps the devkit's drawing order, which matters because a later polygon's hole erases.
+        pieces = _clip(self.geoms[np.sort(self.tree.query(patch))], patch, self.is_polygon)
+        x, y = patch_box[0], patch_box[1]
+        pieces = _batched(affinity.rotate, pieces, -patch_angle, origin=(x, y), use_radians=False)
+        pieces = _batched(affinity.affine_transform, pieces, [1.0, 0.0, 0.0, 1.0, -x, -y])
+        return _as_multipolygons(pieces) if self.is_polygon else pieces
+
+
+class MapRasterizer:
+    """The six nuScenes-360 label classes of one map location, for any lidar pose.
+
+    Loads ``<dataroot>/maps/expansion/<location>.json`` once and indexes the layers it needs once; each
+    :meth:`labels` call then touches only the records near the patch.
+    """
+
+    def __init__(self, dataroot: str | Path, location: str, *, drivable_area: str = "layer",
+                 canvas: tuple[int, int] = CANVAS, patch_size_m: tuple[float, float] = PATCH_SIZE_M):
+        """
+        Args:
+            dataroot: nuScenes data root (the folder holding ``maps/``).
+            location: one of the four nuScenes map names, e.g. ``singapore-onenorth``.
+            drivable_area: ``layer`` (the devkit's drivable_area layer, as the released dataset) or
+                ``segments`` (road_segment + lane, as the paper's text).
+            canvas: (height, width) of the devkit mask in pixels.
+            patch_size_m: (height, width) of the patch in metres.
+        """
+        if drivable_area not in NUSCENES_CLASS_LAYERS:
+            raise ValueError(f"drivable_area must be one of {sorted(NUSCENES_CLASS_LAYERS)}, got {drivable_area!r}")
+        self.class_layers = NUSCENES_CLASS_LAYERS[drivable_area]
+        self.canvas = (int(canvas[0]), int(canvas[1]))
+        self.patch_size_m = (float(patch_size_m[0]), float(patch_size_m[1]))
+        self._local_patch = NuScenesMapExplorer.get_patch_coord((0.0, 0.0, *self.patch_size_m))
+        self.map = _load_map(Path(dataroot), location)
+        patch_devkit_multilinestring()
+        needed = dict.fromkeys(layer for cls in NUSCENES_CLASSES for layer in self.class_layers[cls])
+        try:
+            self._layers = {layer: _LayerIndex(self.map, layer) for layer in needed}
+        except (KeyError, TypeError, ValueError) as exc:  # a record naming a missing node, a 2-point ring, ...
+            raise DataError(f"{self.map.json_fname}: broken map geometry ({type(exc).__name__}: {exc})") from exc
+
+    def labels(self, lidar2global: np.ndarray) -> np.ndarray:
+        """The frame's BEV label, (6, W, H) uint8 in {0, 1} (6, 200, 200 by default).
+
+        ``labels[c, i, j]``: class ``NUSCENES_CLASSES[c]``, i = lidar x index (0 = 50 m to the left),
+        j = lidar y index (0 = 50 m behind): the devkit's ``get_map_mask`` transposed (0, 2, 1).
+        """
+        patch_box, patch_angle = lidar_patch(lidar2global, patch_size_m=self.patch_size_m)
+        patch = NuScenesMapExplorer.get_patch_coord(patch_box, patch_angle)
+        masks = {name: self._draw(layer.patch_geometry(patch, patch_box, patch_angle), layer.is_polygon)
+                 for name, layer in self._layers.items()}
+        out = np.zeros((len(NUSCENES_CLASSES), self.canvas[1], self.canvas[0]), np.uint8)
+        for c, cls in enumerate(NUSCENES_CLASSES):
+            for layer in self.class_layers[cls]:
+                out[c] |= masks[layer].T
+        return out
+
+    def _draw(self, pieces: np.ndarray, is_polygon: bool) -> np.ndarray:
+        """The devkit's ``_polygon_geom_to_mask`` / ``_line_geom_to_mask``, batched: an (H, W) mask.
+
+        Clip to the local patch, shift its corner to 0, scale to pixels, then draw as the devkit's
+        ``mask_for_polygons`` / (fixed) ``mask_for_lines`` do, piece after piece.
+        """
+        patch_h, patch_w = self.patch_size_m
+        pieces = _clip(pieces, self._local_patch, is_polygon)
+        pieces = _batched(affinity.affine_transform, pieces, [1.0, 0.0, 0.0, 1.0, patch_w / 2.0, patch_h / 2.0])
+        pieces = _batched(affinity.scale, pieces, xfact=self.canvas[1] / patch_w, yfact=self.canvas[0] / patch_h,
+                          origin=(0, 0))
+        mask = np.zeros(self.canvas, np.uint8)
+        if len(pieces) == 0:
+            return mask
+        if is_polygon:
+            _fill_polygons(pieces, mask)
+        else:
+            _draw_lines(shapely.get_parts(pieces), mask)
+        return mask
+
+
+def _load_map(dataroot: Path, location: str) -> NuScenesMap:
+    """``NuScenesMap(dataroot, location)``, with every failure a ``DataError`` naming the JSON file."""
+    path = dataroot / "maps" / "expansion" / f"{location}.json"
+    if location not in map_api.locations:
+        raise DataError(f"{path}: unknown nuScenes map location {location!r} (known: {', '.join(map_api.locations)})")
+    if not path.is_file():
+        raise DataError(f"{path}: nuScenes map expansion file is missing")
+    try:
+        return NuScenesMap(dataroot=str(dataroot), map_name=location)
+    except Exception as exc:  # the devkit raises bare Exception, KeyError, JSONDecodeError, ...
+        raise DataError(f"{path}: not a readable v1.3 nuScenes map expansion ({type(exc).__name__}: {exc})") from exc
+
+
+@functools.lru_cache(maxsize=None)
+def _cached_rasterizer(dataroot: str, location: str, drivable_area: str) -> MapRasterizer:
+    return MapRasterizer(dataroot, location, drivable_area=drivable_area)
+
+
+def rasterizer_for(dataroot: str | Path, location: str, drivable_area: str = "layer") -> MapRasterizer:
+    """This process's :class:`MapRasterizer` for a location, loaded on first use only.
+
+    Real map JSONs take seconds and hundreds of MB to load, so each worker loads each location it
+    actually meets at most once.
+    """
+    return _cached_rasterizer(str(Path(dataroot).resolve()), location, drivable_area)

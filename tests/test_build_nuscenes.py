@@ -1,0 +1,337 @@
+"""``onebev-build nuscenes`` end to end on synthetic and genuine nuScenes roots.
+
+One small synthetic root (three scenes over both mini splits, 400x225 images) is built once per
+session; each test builds into its own OUT. Expected values come from the devkit itself (scene
+order by ``splits``, samples by the ``next`` chain, labels by ``NuScenesMap.get_map_mask``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from nuscenes.map_expansion.map_api import NuScenesMap
+from nuscenes.nuscenes import NuScenes
+from nuscenes.utils.splits import create_splits_scenes
+from pyquaternion import Quaternion
+
+from cli.build import main
+from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
+from stitcher.codec import decode_panorama
+from stitcher.errors import DataError
+from stitcher.shards import file_sha256, read_manifest
+from stitcher.sources.nuscenes import NuScenesSource
+from stitcher.sources.nuscenes_map import patch_devkit_multilinestring
+from stitcher.synth import make_nuscenes
+
+SCENES = 3  # make_nuscenes: scene-0061, scene-0553 (mini_train), scene-0103 (mini_val), two locations
+FRAMES_PER_SCENE = 3
+SHARD_SIZE = 2
+
+
+@pytest.fixture(scope="module", autouse=True)
+def lut_cache(tmp_path_factory) -> Path:
+    """One lookup-table cache for every build here (also for the CLI subprocess), not ~/.cache."""
+    cache = tmp_path_factory.mktemp("lut-cache")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("ONEBEV_CACHE_DIR", str(cache))
+        yield cache
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("nuscenes-synth")
+    make_nuscenes(root, version="v1.0-mini", scenes=SCENES, frames_per_scene=FRAMES_PER_SCENE,
+                  image_size=(400, 225))
+    return root
+
+
+@pytest.fixture(scope="session")
+def devkit(synth_root) -> NuScenes:
+    return NuScenes("v1.0-mini", str(synth_root), verbose=False)
+
+
+def build(*args: str) -> "click.testing.Result":  # noqa: F821
+    return CliRunner().invoke(main, ["nuscenes", *args], catch_exceptions=False)
+
+
+def common(root: Path, out: Path, *extra: str) -> list[str]:
+    return ["--root", str(root), "--version", "v1.0-mini", "--out", str(out), "--shard-size", str(SHARD_SIZE),
+            "--workers", "1", *extra]
+
+
+@pytest.fixture(scope="session")
+def reference_build(synth_root, tmp_path_factory) -> Path:
+    """An uninterrupted two-worker build with default options: the shards every other build is compared to."""
+    out = tmp_path_factory.mktemp("reference") / "out"
+    result = build(*common(synth_root, out)[:-2], "--workers", "2")
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def expected_frames(nusc: NuScenes, split: str) -> list[str]:
+    by_name = {s["name"]: s for s in nusc.scene}
+    tokens = []
+    for name in create_splits_scenes()[split]:
+        if name in by_name:
+            token = by_name[name]["first_sample_token"]
+            while token:
+                tokens.append(token)
+                token = nusc.get("sample", token)["next"]
+    return tokens
+
+
+def devkit_labels(nusc: NuScenes, root: Path, token: str, drivable_area: str) -> np.ndarray:
+    """The label as the authors' script computes it: get_map_mask around LIDAR_TOP, transposed (0, 2, 1)."""
+    patch_devkit_multilinestring()
+    lidar = nusc.get("sample_data", nusc.get("sample", token)["data"]["LIDAR_TOP"])
+    pose, calib = nusc.get("ego_pose", lidar["ego_pose_token"]), nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])
+    rotation = Quaternion(pose["rotation"]).rotation_matrix @ Quaternion(calib["rotation"]).rotation_matrix
+    centre = Quaternion(pose["rotation"]).rotate(calib["translation"]) + np.asarray(pose["translation"])
+    location = nusc.get("log", nusc.get("scene", nusc.get("sample", token)["scene_token"])["log_token"])["location"]
+    nusc_map = NuScenesMap(str(root), location)
+    angle = math.degrees(math.atan2(rotation[1, 0], rotation[0, 0]))
+    layers = NUSCENES_CLASS_LAYERS[drivable_area]
+    channels = []
+    for cls in NUSCENES_CLASSES:
+        masks = nusc_map.get_map_mask((centre[0], centre[1], 100, 100), angle, list(layers[cls]), (200, 200))
+        channels.append(masks.max(axis=0))
+    return np.stack(channels).transpose(0, 2, 1)
+
+
+def shard_files(out: Path) -> list[Path]:
+    return sorted(out.glob("*/shard-*.h5"))
+
+
+def check_build(out: Path, nusc: NuScenes, root: Path, drivable_area: str) -> None:
+    manifest = read_manifest(out)
+    assert manifest["dataset"] == "nuscenes-360" and manifest["classes"] == list(NUSCENES_CLASSES)
+    assert manifest["source"]["drivable_area"] == drivable_area
+    assert manifest["skipped"] == []
+    for split in ("mini_train", "mini_val"):
+        tokens = expected_frames(nusc, split)
+        entry = manifest["splits"][split]
+        assert entry["frames"] == len(tokens) and entry["scenes"] == len(tokens) // FRAMES_PER_SCENE
+        assert [s["frames"] for s in entry["shards"]] == [len(tokens[i:i + SHARD_SIZE])
+                                                         for i in range(0, len(tokens), SHARD_SIZE)]
+        built = []
+        for shard in entry["shards"]:
+            path = out / shard["file"]
+            assert file_sha256(path) == shard["sha256"]
+            with h5py.File(path, "r") as h5:
+                assert h5.attrs["split"] == split
+                for i, token in enumerate(h5["frame_id"].asstr()[:]):
+                    built.append(token)
+                    np.testing.assert_array_equal(h5["bev"][i], devkit_labels(nusc, root, token, drivable_area))
+                    assert h5["timestamp"][i] == nusc.get("sample", token)["timestamp"]
+                    assert decode_panorama(h5["pano"][i].tobytes()).shape == (600, 9600, 3)
+        assert built == tokens
+
+
+def test_default_build_matches_devkit(reference_build, devkit, synth_root) -> None:
+    check_build(reference_build, devkit, synth_root, "layer")
+    manifest = read_manifest(reference_build)
+    assert manifest["panorama"] == {"height": 600, "width": 9600, "codec": "jpeg", "quality": 95, "geometry": "paper"}
+    assert manifest["bev"] == {"size": [200, 200], "resolution_m": 0.5, "range_m": [-50, 50, -50, 50]}
+
+
+def test_segments_and_calibrated_build_matches_devkit(synth_root, devkit, reference_build, tmp_path) -> None:
+    out = tmp_path / "out"
+    result = build(*common(synth_root, out, "--drivable-area", "segments", "--geometry", "calibrated"))
+    assert result.exit_code == 0, result.output
+    check_build(out, devkit, synth_root, "segments")
+    assert read_manifest(out)["panorama"]["geometry"] == "calibrated"
+    with h5py.File(out / "mini_train/shard-00000.h5") as ours, \
+            h5py.File(reference_build / "mini_train/shard-00000.h5") as paper:
+        assert not np.array_equal(decode_panorama(ours["pano"][0].tobytes()),
+                                  decode_panorama(paper["pano"][0].tobytes()))
+
+
+def test_summary_table(synth_root, devkit, tmp_path) -> None:
+    result = build(*common(synth_root, tmp_path / "out", "--limit", "2"))
+    assert result.exit_code == 0, result.output
+    rows = {line.split()[0]: line.split()[1:] for line in result.output.splitlines() if line.startswith("mini_")}
+    assert rows == {"mini_train": ["2", "1", "0", "1"], "mini_val": ["2", "1", "0", "1"]}
+    assert "frames/s" in result.output
+
+
+def wait_for(predicate, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+def test_resume_after_kill_gives_the_same_shards(synth_root, reference_build, tmp_path) -> None:
+    out = tmp_path / "out"
+    command = [str(Path(sys.executable).parent / "onebev-build"), "nuscenes", *common(synth_root, out)]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        wait_for(lambda: any((out / ".build" / "done").glob("*.json")) or process.poll() is not None)
+        assert process.poll() is None, "the build finished before it could be killed"
+        os.killpg(process.pid, signal.SIGKILL)
+    finally:
+        process.wait()
+    assert not (out / "manifest.json").exists()
+    for path in shard_files(out):  # whatever carries a final name is a complete shard
+        with h5py.File(path, "r") as h5:
+            assert len(h5["frame_id"]) == len(h5["pano"]) > 0
+    done_before = {p.name for p in (out / ".build" / "done").glob("*.json")}
+    stale = out / "mini_val" / "shard-00000.h5.tmp-999999"
+    stale.parent.mkdir(exist_ok=True)
+    stale.write_bytes(b"left by a killed writer")
+
+    result = build(*common(synth_root, out))
+    assert result.exit_code == 0, result.output
+    assert f"{len(done_before)} already complete" in result.output
+    assert not stale.exists()
+    assert read_manifest(out)["splits"] == read_manifest(reference_build)["splits"]
+    assert sorted(p.name for p in out.rglob("*") if p.is_file() and ".build" not in p.parts) == \
+        sorted(p.name for p in reference_build.rglob("*") if p.is_file() and ".build" not in p.parts)
+
+
+def test_parts_build_disjoint_shards_into_one_out(synth_root, reference_build, tmp_path) -> None:
+    out = tmp_path / "out"
+    first = build(*common(synth_root, out, "--part", "1/2"))
+    assert first.exit_code == 0, first.output
+    assert not (out / "manifest.json").exists()
+    assert "manifest not written yet" in first.output
+    # Ordinals: mini_train shards 0, 1, 2 then mini_val shards 3, 4; part 1/2 takes the odd ones.
+    assert [p.relative_to(out).as_posix() for p in shard_files(out)] == ["mini_train/shard-00001.h5",
+                                                                         "mini_val/shard-00000.h5"]
+    second = build(*common(synth_root, out, "--part", "0/2"))
+    assert second.exit_code == 0, second.output
+    assert read_manifest(out)["splits"] == read_manifest(reference_build)["splits"]
+
+
+def test_manifest_only(synth_root, tmp_path) -> None:
+    out = tmp_path / "out"
+    refused = build(*common(synth_root, out, "--manifest-only"))
+    assert refused.exit_code != 0 and "not complete" in refused.output
+    assert build(*common(synth_root, out)).exit_code == 0
+    (out / "manifest.json").unlink()
+    written = build(*common(synth_root, out, "--manifest-only"))
+    assert written.exit_code == 0 and (out / "manifest.json").is_file()
+
+
+def test_other_options_into_the_same_out_are_refused(synth_root, tmp_path) -> None:
+    out = tmp_path / "out"
+    assert build(*common(synth_root, out, "--limit", "1")).exit_code == 0
+    result = build(*common(synth_root, out, "--limit", "1", "--codec", "png"))
+    assert result.exit_code != 0
+    assert "holds a build with other input or options" in result.output
+
+
+# ---- errors ---------------------------------------------------------------------------------------
+
+@pytest.fixture
+def broken_root(synth_root, tmp_path) -> Path:
+    """A private copy of the synthetic root that a test may damage."""
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root)
+    return root
+
+
+def assert_fails_naming(result, culprit: str, out: Path | None = None) -> None:
+    assert result.exit_code != 0
+    message = [line for line in result.output.splitlines() if line.startswith("Error:")]
+    assert len(message) == 1 and culprit in message[0], result.output
+    if out is not None:
+        assert not (out / "manifest.json").exists()
+        leftovers = [p for p in out.rglob("*.h5*") if p.suffix != ".h5"]
+        assert leftovers == []
+
+
+def test_wrong_root(tmp_path) -> None:
+    assert_fails_naming(build(*common(tmp_path / "nowhere", tmp_path / "out")), str(tmp_path / "nowhere"))
+
+
+def test_unknown_version(synth_root, tmp_path) -> None:
+    with pytest.raises(DataError, match="--version v2.0-mini"):
+        NuScenesSource(synth_root, "v2.0-mini")
+
+
+def test_missing_version_folder_lists_found(broken_root, tmp_path) -> None:
+    (broken_root / "v1.0-mini").rename(broken_root / "v1.0-trainval")
+    result = build(*common(broken_root, tmp_path / "out"))
+    assert_fails_naming(result, str(broken_root / "v1.0-mini"))
+    assert "found: v1.0-trainval" in result.output
+
+
+def test_missing_table(broken_root, tmp_path) -> None:
+    (broken_root / "v1.0-mini" / "ego_pose.json").unlink()
+    assert_fails_naming(build(*common(broken_root, tmp_path / "out")), str(broken_root / "v1.0-mini" / "ego_pose.json"))
+
+
+def test_corrupt_table(broken_root, tmp_path) -> None:
+    (broken_root / "v1.0-mini" / "sample.json").write_text("[{")
+    assert_fails_naming(build(*common(broken_root, tmp_path / "out")), str(broken_root / "v1.0-mini" / "sample.json"))
+
+
+def test_unknown_split(synth_root, tmp_path) -> None:
+    assert_fails_naming(build(*common(synth_root, tmp_path / "out", "--splits", "train")), "--splits train")
+
+
+def test_missing_map_expansion(broken_root, tmp_path) -> None:
+    path = sorted((broken_root / "maps" / "expansion").glob("*.json"))[-1]
+    path.unlink()
+    assert_fails_naming(build(*common(broken_root, tmp_path / "out")), str(path), tmp_path / "out")
+
+
+def a_camera_image(nusc: NuScenes, root: Path, split: str, position: int) -> tuple[str, Path]:
+    token = expected_frames(nusc, split)[position]
+    data = nusc.get("sample_data", nusc.get("sample", token)["data"]["CAM_FRONT_LEFT"])
+    return token, root / data["filename"]
+
+
+@pytest.mark.parametrize("damage", ["missing", "corrupt"])
+def test_bad_image_aborts_naming_the_file(broken_root, devkit, tmp_path, damage: str) -> None:
+    out = tmp_path / "out"
+    _, image = a_camera_image(devkit, broken_root, "mini_train", SHARD_SIZE + 1)  # in the second shard
+    image.unlink() if damage == "missing" else image.write_bytes(image.read_bytes()[:500])
+    assert_fails_naming(build(*common(broken_root, out)), str(image), out)
+    assert [p.relative_to(out).as_posix() for p in shard_files(out)] == ["mini_train/shard-00000.h5"]
+
+
+def test_skip_bad_records_the_frame(broken_root, devkit, tmp_path) -> None:
+    out = tmp_path / "out"
+    token, image = a_camera_image(devkit, broken_root, "mini_val", 0)
+    image.unlink()
+    result = build(*common(broken_root, out, "--skip-bad"))
+    assert result.exit_code == 0, result.output
+    manifest = read_manifest(out)
+    assert [s["frame_id"] for s in manifest["skipped"]] == [token]
+    assert str(image) in manifest["skipped"][0]["reason"]
+    assert manifest["splits"]["mini_val"]["frames"] == FRAMES_PER_SCENE - 1
+    row = next(line.split() for line in result.output.splitlines() if line.startswith("mini_val"))
+    assert row[1:4] == [str(FRAMES_PER_SCENE - 1), "1", "1"]
+    with h5py.File(out / "mini_val/shard-00000.h5") as h5:
+        assert token not in list(h5["frame_id"].asstr()[:])
+
+
+# ---- the genuine frame ----------------------------------------------------------------------------
+
+def test_scene_0061_reproduces_the_authors_panorama(scene_0061, tmp_path) -> None:
+    out = tmp_path / "out"
+    result = build("--root", str(scene_0061), "--version", "v1.0-mini", "--out", str(out), "--splits", "mini_train",
+                   "--codec", "png", "--geometry", "paper", "--workers", "1", "--cache-dir", str(tmp_path / "cache"))
+    assert result.exit_code == 0, result.output
+    with h5py.File(out / "mini_train/shard-00000.h5") as h5:
+        assert list(h5["frame_id"].asstr()[:]) == ["ca9a282c9e77460f8360f564131a8af5"]
+        ours = decode_panorama(h5["pano"][0].tobytes()).astype(np.float64)
+    reference = cv2.imread(str(scene_0061 / "reference_pano.png")).astype(np.float64)
+    mse = np.mean((ours - reference) ** 2)
+    assert 10 * np.log10(255.0 ** 2 / max(mse, 1e-12)) >= 40.0
+    assert np.mean(np.abs(ours - reference)) <= 1.0

@@ -1,0 +1,120 @@
+"""The calibrated geometry: exact projection of a virtual sphere, feathered blending."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stitcher import geometry_calibrated
+from stitcher.camera import Camera, Rig
+from stitcher.geometry_calibrated import front_yaw, pixel_rays, projection
+from stitcher.lut import build_lookup_table
+from stitcher.panorama import panorama_to_ego, ray_directions
+from stitcher.synth.rig import nuscenes_rig
+
+SMALL_IMAGE = (400, 225)
+SMALL_PANO = (150, 2400)  # a quarter of the real size in both directions
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return float(10 * np.log10(255.0**2 / mse))
+
+
+def sky(directions: np.ndarray) -> np.ndarray:
+    """A smooth BGR texture on the sphere at infinity: (..., 3) unit ego directions -> uint8 colours.
+
+    Sums of plane waves with periods of 25-60 degrees, so resampling blur stays far below 1 grey level.
+    """
+    waves = np.array([[3.0, 5.0, 1.0], [-6.0, 2.0, 4.0], [2.0, -7.0, 3.0], [5.0, 4.0, -6.0]])
+    phase = directions @ waves.T
+    colours = 128 + 40 * np.sin(phase[..., :3]) + 30 * np.cos(phase[..., 1:] + 1.0)
+    return np.clip(np.rint(colours), 0, 255).astype(np.uint8)
+
+
+def sky_frame(rig: Rig, pano_size: tuple[int, int]) -> tuple[list[np.ndarray], np.ndarray]:
+    """Six camera images of the sky (pure rotation: no parallax) and the ideal panorama of it."""
+    images = [sky(pixel_rays(cam)) for cam in rig]
+    ideal = sky(ray_directions(*pano_size) @ panorama_to_ego(front_yaw(rig)).T)
+    return images, ideal
+
+
+def test_sky_at_infinity_is_stitched_to_resampling_accuracy():
+    rig = nuscenes_rig(SMALL_IMAGE)
+    images, ideal = sky_frame(rig, SMALL_PANO)
+    calibrated = build_lookup_table(rig, "calibrated", pano_size=SMALL_PANO, sphere_radius_m=math.inf)
+    paper = build_lookup_table(rig, "paper", pano_size=SMALL_PANO)
+    got = psnr(calibrated.stitch(images), ideal)
+    baseline = psnr(paper.stitch(images), ideal)
+    assert got >= 35.0
+    assert got >= baseline + 10.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(index=st.integers(0, 5), u=st.floats(0, 399), v=st.floats(0, 224),
+       radius=st.one_of(st.just(math.inf), st.floats(2.0, 200.0)))
+def test_camera_pixel_to_sphere_point_and_back(index, u, v, radius):
+    """Pixel -> ray -> point on the sphere -> panorama ray -> the geometry's projection -> same pixel."""
+    rig = nuscenes_rig(SMALL_IMAGE)
+    cam = rig[index]
+    ray = cam.rotation @ np.linalg.solve(cam.intrinsics, [u, v, 1.0])
+    ray /= np.linalg.norm(ray)
+    centre = rig.mean_translation
+    if math.isinf(radius):
+        direction = ray
+    else:  # where the camera ray leaves the sphere |X - O| = radius (the camera is inside it)
+        offset = cam.translation - centre
+        b = offset @ ray
+        t = -b + math.sqrt(b * b - (offset @ offset - radius**2))
+        direction = (cam.translation + t * ray - centre) / radius
+    pano_ray = panorama_to_ego(front_yaw(rig)).T @ direction
+    matrix, shift = projection(rig, index, radius)
+    h = matrix @ pano_ray + shift
+    assert h[2] > 0
+    np.testing.assert_allclose(h[:2] / h[2], [u, v], atol=1e-6)
+
+
+def test_every_pixel_of_the_real_rig_is_covered():
+    for radius in (math.inf, geometry_calibrated.DEFAULT_SPHERE_RADIUS_M, 5.0):
+        table = build_lookup_table(nuscenes_rig(SMALL_IMAGE), "calibrated", pano_size=SMALL_PANO,
+                                   sphere_radius_m=radius)
+        assert table.coverage.min() >= 1, radius
+
+
+@pytest.mark.parametrize("colour", [(0, 0, 0), (255, 255, 255), (37, 141, 230)])
+def test_constant_world_gives_a_constant_panorama(colour):
+    rig = nuscenes_rig(SMALL_IMAGE)
+    table = build_lookup_table(rig, "calibrated", pano_size=SMALL_PANO)
+    images = [np.full((cam.height, cam.width, 3), colour, dtype=np.uint8) for cam in rig]
+    pano = table.stitch(images)
+    assert np.all(pano == np.array(colour, dtype=np.uint8))
+
+
+def test_feather_is_smooth_positive_inside_and_zero_outside():
+    distance = np.linspace(-5, 60, 651)
+    ramp = geometry_calibrated.feather(distance, 40.0)
+    assert np.all(ramp[distance < 0] == 0)
+    assert np.all(ramp[distance >= 0] > 0) and np.all(ramp[distance >= 40] == 1)
+    assert np.all(np.diff(ramp[distance >= 0]) >= 0)
+    assert np.max(np.abs(np.diff(ramp))) < 0.01  # no step anywhere
+
+
+def test_roll_and_principal_point_are_honoured():
+    """A camera rolled and shifted by the calibration still lands the sky where the ideal panorama has it."""
+    base = nuscenes_rig(SMALL_IMAGE)
+    roll = np.deg2rad(8.0)
+    about_axis = np.array([[math.cos(roll), -math.sin(roll), 0], [math.sin(roll), math.cos(roll), 0], [0, 0, 1]])
+    cams = list(base)
+    front = cams[3]
+    K = front.intrinsics.copy()
+    K[0, 2] += 25.0
+    cams[3] = Camera(front.name, front.width, front.height, K, front.rotation @ about_axis, front.translation,
+                     front.nominal_fov_deg)
+    rig = Rig(tuple(cams))
+    images, ideal = sky_frame(rig, SMALL_PANO)
+    pano = build_lookup_table(rig, "calibrated", pano_size=SMALL_PANO, sphere_radius_m=math.inf).stitch(images)
+    assert psnr(pano, ideal) >= 35.0

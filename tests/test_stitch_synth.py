@@ -1,0 +1,44 @@
+"""Both geometries against the ideal panorama of a synthetic nuScenes frame (``onebev-synth``)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from stitcher.classes import NUSCENES_CAMERAS
+from stitcher.codec import decode_image
+from stitcher.lut import build_lookup_table
+from stitcher.synth import make_nuscenes
+from stitcher.synth.rig import nuscenes_rig
+
+IMAGE = (400, 225)
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return float(10 * np.log10(255.0**2 / mse))
+
+
+@pytest.fixture(scope="module")
+def synthetic_frame(tmp_path_factory):
+    """(six camera images C1..C6, ideal 600x9600 panorama) of one synchronous synthetic key frame."""
+    out = tmp_path_factory.mktemp("synth")
+    info = make_nuscenes(out / "root", seed=3, scenes=1, frames_per_scene=1, image_size=IMAGE,
+                         gt_pano_dir=out / "gt", synchronous=True)
+    records = json.loads((out / "root" / info["version"] / "sample_data.json").read_text())
+    (ideal,) = sorted((out / "gt").glob("*.png"))
+    files = {r["filename"].split("/")[1]: r["filename"] for r in records
+             if r["sample_token"] == ideal.stem and r["filename"].startswith("samples/CAM_")}
+    images = [decode_image(out / "root" / files[channel]) for channel in NUSCENES_CAMERAS]
+    return images, decode_image(ideal)
+
+
+def test_calibrated_beats_paper_on_a_synthetic_frame(synthetic_frame):
+    images, ideal = synthetic_frame
+    rig = nuscenes_rig(IMAGE)
+    paper = psnr(build_lookup_table(rig, "paper").stitch(images), ideal)
+    calibrated = psnr(build_lookup_table(rig, "calibrated").stitch(images), ideal)
+    # 400x225 cameras are 4-5x coarser than the panorama, which caps either method near 22 dB.
+    assert calibrated >= paper + 2.0

@@ -1,0 +1,261 @@
+"""onebev-synth nuscenes: the real devkit reads it, masks sit where the world put them, images match the map."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from nuscenes.map_expansion.map_api import NuScenesMap
+from nuscenes.nuscenes import NuScenes
+from nuscenes.utils import splits
+from pyquaternion import Quaternion
+from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
+
+from cli.synth import main as synth_cli
+from stitcher.camera import Camera
+from stitcher.synth import make_nuscenes
+from stitcher.synth.raster import ASPHALT, GRASS, GROUND_COLOURS
+from stitcher.synth.render import Scene, camera_rays, cast_rays
+from stitcher.synth.world import Box, Pose, World, make_world
+
+SEED = 3
+SIZE = (160, 90)
+ALL_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway", "stop_line",
+              "carpark_area", "road_divider", "lane_divider")
+POLYGON_LAYERS = ALL_LAYERS[:8]
+PATCH_M, CANVAS = 100.0, 200
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth-nuscenes")
+    make_nuscenes(out, seed=SEED, scenes=2, frames_per_scene=5, image_size=SIZE)
+    return out
+
+
+@pytest.fixture(scope="module")
+def nusc(root) -> NuScenes:
+    return NuScenes("v1.0-mini", str(root), verbose=False)
+
+
+def _lidar_global(nusc: NuScenes, sample: dict) -> np.ndarray:
+    """lidar2global of a sample (ego2global @ lidar2ego), as the builder computes it."""
+    sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    cs, ep = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]), nusc.get("ego_pose", sd["ego_pose_token"])
+    matrices = []
+    for record in (ep, cs):
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = Quaternion(record["rotation"]).rotation_matrix, record["translation"]
+        matrices.append(m)
+    return matrices[0] @ matrices[1]
+
+
+def _mask_value(mask: np.ndarray, centre: np.ndarray, point) -> int:
+    """The axis-aligned (patch_angle 0) mask at a global point: row ~ global y, column ~ global x."""
+    col = int((point[0] - centre[0] + PATCH_M / 2) / (PATCH_M / CANVAS))
+    row = int((point[1] - centre[1] + PATCH_M / 2) / (PATCH_M / CANVAS))
+    return int(mask[row, col])
+
+
+def _inside_probe(polygon: Polygon) -> Point | None:
+    """A point at least 1 m inside ``polygon`` (away from rasterisation edges), if there is one."""
+    core = polygon.buffer(-1.0)
+    return None if core.is_empty else core.representative_point()
+
+
+def test_devkit_loads_every_table_with_linked_records(root, nusc):
+    assert {s["name"] for s in nusc.scene} == {splits.mini_train[0], splits.mini_val[0]}
+    assert len({log["location"] for log in nusc.log}) == 2
+    for scene in nusc.scene:
+        tokens, token = [], scene["first_sample_token"]
+        while token:
+            tokens.append(token)
+            token = nusc.get("sample", token)["next"]
+        assert len(tokens) == scene["nbr_samples"] == 5 and tokens[-1] == scene["last_sample_token"]
+        stamps = [nusc.get("sample", t)["timestamp"] for t in tokens]
+        assert np.all(np.diff(stamps) == 500_000)
+    for sample in nusc.sample:
+        assert len(sample["data"]) == 7
+        path, boxes, K = nusc.get_sample_data(sample["data"]["CAM_FRONT"])
+        image = cv2.imread(path)
+        assert image.shape == (SIZE[1], SIZE[0], 3) and K.shape == (3, 3)
+        lidar = np.fromfile(nusc.get_sample_data_path(sample["data"]["LIDAR_TOP"]), dtype=np.float32)
+        assert lidar.size > 0 and lidar.size % 5 == 0
+    assert all(a["num_lidar_pts"] >= 0 for a in nusc.sample_annotation) and nusc.instance
+    # Every log but the first carries its own (perturbed) rig.
+    rigs = {tuple(np.round(cs["translation"], 6)) for cs in nusc.calibrated_sensor}
+    assert len(rigs) > 7
+
+
+def test_map_masks_for_all_layers_show_every_class_near_the_route(root, nusc):
+    present_frames = 0
+    maps = {loc: NuScenesMap(str(root), loc) for loc in {log["location"] for log in nusc.log}}
+    multiline_crashes = 0
+    for sample in nusc.sample:
+        location = nusc.get("log", nusc.get("scene", sample["scene_token"])["log_token"])["location"]
+        centre = _lidar_global(nusc, sample)[:2, 3]
+        patch = (centre[0], centre[1], PATCH_M, PATCH_M)
+        polygons = maps[location].get_map_mask(patch, 0.0, list(POLYGON_LAYERS), (CANVAS, CANVAS))
+        assert polygons.shape == (8, CANVAS, CANVAS) and polygons.dtype == np.uint8
+        try:  # devkit 1.2.0 crashes on a divider that leaves and re-enters the patch (DESIGN.md section 1)
+            lines = maps[location].get_map_mask(patch, 0.0, ["road_divider", "lane_divider"], (CANVAS, CANVAS))
+        except TypeError as error:
+            assert "MultiLineString" in str(error)
+            multiline_crashes += 1
+            continue
+        counts = dict(zip(ALL_LAYERS, np.concatenate([polygons, lines]).sum(axis=(1, 2))))
+        if all(counts[layer] >= 2 for layer in ("drivable_area", "ped_crossing", "walkway", "stop_line",
+                                                 "carpark_area")) and counts["road_divider"] + counts["lane_divider"]:
+            present_frames += 1
+    assert present_frames >= (len(nusc.sample) - multiline_crashes) / 2
+
+
+def test_masks_are_where_the_world_put_them(root, nusc):
+    checked = {"walkway": 0, "ped_crossing": 0, "carpark_hole": 0, "driveway": 0, "crossing_ahead": 0}
+    locations = {log["location"] for log in nusc.log}
+    worlds = {loc: make_world(loc, SEED) for loc in locations}
+    maps = {loc: NuScenesMap(str(root), loc) for loc in locations}
+    for sample in nusc.sample:
+        location = nusc.get("log", nusc.get("scene", sample["scene_token"])["log_token"])["location"]
+        world = worlds[location]
+        lidar = _lidar_global(nusc, sample)
+        centre, heading = lidar[:2, 3], lidar[:2, 1]  # nuScenes lidar y points forward
+        layers = ["drivable_area", "road_segment", "lane", "ped_crossing", "walkway", "carpark_area"]
+        mask = dict(zip(layers, maps[location].get_map_mask(
+            (centre[0], centre[1], PATCH_M, PATCH_M), 0.0, layers, (CANVAS, CANVAS))))
+        near = box(*(centre - 45.0), *(centre + 45.0))
+        for layer in ("walkway", "ped_crossing"):
+            for feature in world.layer(layer):
+                probe = _inside_probe(feature.geometry.intersection(near))
+                if probe is not None:
+                    assert _mask_value(mask[layer], centre, probe.coords[0]) == 1
+                    checked[layer] += 1
+                    ahead = np.dot(np.array(probe.coords[0]) - centre, heading)
+                    lateral = abs(np.cross(heading, np.array(probe.coords[0]) - centre))
+                    checked["crossing_ahead"] += layer == "ped_crossing" and 5.0 < ahead < 40.0 and lateral < 6.0
+        for feature in world.layer("carpark_area"):
+            hole = Polygon(feature.geometry.interiors[0]).representative_point()
+            if near.contains(hole):
+                assert _mask_value(mask["carpark_area"], centre, hole.coords[0]) == 0
+                probe = _inside_probe(feature.geometry.intersection(near))
+                assert _mask_value(mask["carpark_area"], centre, probe.coords[0]) == 1
+                checked["carpark_hole"] += 1
+        driveways = world.union("drivable_area").difference(world.union("road_segment")).buffer(-0.5)
+        for piece in getattr(driveways, "geoms", [driveways]):
+            probe = piece.representative_point()
+            if piece.area > 20 and near.contains(probe):
+                values = [_mask_value(mask[layer], centre, probe.coords[0]) for layer in ("drivable_area",
+                                                                                            "road_segment", "lane")]
+                assert values == [1, 0, 0]
+                checked["driveway"] += 1
+    assert all(count > 0 for count in checked.values()), checked
+
+
+def test_a_camera_pixel_whose_ray_hits_the_road_shows_road_colour(root, nusc):
+    sample = nusc.sample[2]
+    world = make_world(nusc.get("log", nusc.get("scene", sample["scene_token"])["log_token"])["location"], SEED)
+    scene = Scene(world)
+    checked = {ASPHALT: 0, GRASS: 0}
+    for channel in ("CAM_FRONT", "CAM_BACK_LEFT", "CAM_FRONT_RIGHT"):
+        sd = nusc.get("sample_data", sample["data"][channel])
+        cs, ep = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]), nusc.get("ego_pose", sd["ego_pose_token"])
+        camera = Camera(channel, *SIZE, cs["camera_intrinsic"], Quaternion(cs["rotation"]).rotation_matrix,
+                        cs["translation"], 70.0)
+        yaw = Quaternion(ep["rotation"]).yaw_pitch_roll[0]
+        origin, rays = camera_rays(camera, Pose(ep["translation"][0], ep["translation"][1], yaw))
+        image = cv2.imread(str(root / sd["filename"])).reshape(-1, 3).astype(int)
+        t = -origin[0, 2] / np.minimum(rays[:, 2], -1e-9)
+        ground = origin[0, :2] + t[:, None] * rays[:, :2]
+        distance = t * np.linalg.norm(rays, axis=1)  # metres to the ground along the ray
+        unoccluded = (rays[:, 2] < 0) & np.isclose(cast_rays(scene, origin, rays).depth, distance, rtol=1e-4)
+        unoccluded &= distance < 25.0
+        raster = scene.ground
+        for cls in checked:
+            # The 3 x 3 neighbourhood on the ground must be the class too (JPEG blurs edges).
+            same = np.ones(len(rays), bool)
+            for dx in (-0.4, 0.0, 0.4):
+                for dy in (-0.4, 0.0, 0.4):
+                    same &= raster.sample(ground + (dx, dy), outside=GRASS) == cls
+            pick = np.flatnonzero(same & unoccluded)
+            assert np.all(np.abs(image[pick] - GROUND_COLOURS[cls]).mean(axis=1) < 30)
+            checked[cls] += len(pick)
+    assert min(checked.values()) > 20, checked
+
+
+def _tree_digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_gives_byte_identical_files(tmp_path):
+    options = dict(scenes=2, frames_per_scene=2, image_size=(96, 54))
+    make_nuscenes(tmp_path / "a", seed=7, **options)
+    make_nuscenes(tmp_path / "b", seed=7, **options)
+    make_nuscenes(tmp_path / "c", seed=8, **options)
+    a, b, c = (_tree_digest(tmp_path / name) for name in "abc")
+    assert a == b and len(a) > 30
+    assert len(a) == len(c) and a != c  # another seed: another world and other tokens
+
+
+def test_world_holds_a_divider_that_leaves_and_reenters_a_patch():
+    world = make_world("singapore-onenorth", 0)
+    found = False
+    for distance in np.arange(0.0, world.route.length, 10.0):
+        pose = world.pose_at(float(distance))
+        patch = box(pose.x - 50, pose.y - 50, pose.x + 50, pose.y + 50)
+        found |= any(isinstance(f.geometry.intersection(patch), MultiLineString) for f in world.layer("lane_divider"))
+    assert found
+
+
+@settings(max_examples=30, deadline=None)
+@given(x=st.floats(-30, 30), y=st.floats(-30, 30), z=st.floats(0.5, 20), yaw=st.floats(-3.2, 3.2),
+       length=st.floats(1, 10), width=st.floats(1, 10), height=st.floats(1, 10), aim=st.floats(0.05, 0.95))
+def test_ray_aimed_at_a_box_hits_its_surface_first(x, y, z, yaw, length, width, height, aim):
+    target = Box("vehicle", 0.0, 0.0, length, width, height, yaw, (0, 0, 0))
+    if target.footprint().buffer(0.5).contains(Point(x, y)):
+        return  # the origin must be outside the box
+    world = World("singapore-onenorth", 0, [], [target], LineString([(0, 0), (1, 0)]))
+    origin = np.array([[x, y, z]])
+    aim_point = np.array([0.0, 0.0, aim * height])
+    direction = aim_point - origin
+    hit_distance = cast_rays(world, origin, direction).depth[0]
+    assert hit_distance <= np.linalg.norm(direction) + 1e-6
+    hit = origin[0] + direction[0] / np.linalg.norm(direction) * hit_distance
+    c, s = math.cos(yaw), math.sin(yaw)
+    local = np.array([c * hit[0] + s * hit[1], -s * hit[0] + c * hit[1], hit[2]])
+    excess = np.abs(local - [0, 0, height / 2]) - [length / 2, width / 2, height / 2]
+    assert np.max(excess) == pytest.approx(0.0, abs=1e-6)  # on the surface, not inside or beyond
+
+
+def test_cli_writes_the_tree_and_the_ideal_panorama(tmp_path):
+    out, pano = tmp_path / "root", tmp_path / "pano"
+    result = CliRunner().invoke(synth_cli, ["nuscenes", "--out", str(out), "--scenes", "1", "--frames-per-scene", "1",
+                                            "--image-size", "64x36", "--gt-pano", str(pano)])
+    assert result.exit_code == 0, result.output
+    tables = sorted(p.stem for p in (out / "v1.0-mini").glob("*.json"))
+    assert len(tables) == 13
+    (sample,) = NuScenes("v1.0-mini", str(out), verbose=False).sample
+    image = cv2.imread(str(pano / f"{sample['token']}.png"))
+    assert image.shape == (600, 9600, 3)
+    # The upper rows are sky (bluish); the lowest rows straight ahead (the middle columns) see the lane.
+    assert image[:20, :, 0].mean() > image[:20, :, 2].mean() + 20
+    ahead = np.median(image[-5:, 4600:5000].reshape(-1, 3), axis=0)
+    assert np.abs(ahead - GROUND_COLOURS[ASPHALT]).max() < 25
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--image-size", "0x5"], "--image-size"),
+    (["--image-size", "big"], "--image-size"),
+    (["--scenes", "11"], "--scenes 11"),
+])
+def test_cli_rejects_bad_options_with_a_clear_message(tmp_path, args, needle):
+    result = CliRunner().invoke(synth_cli, ["nuscenes", "--out", str(tmp_path / "x"), *args])
+    assert result.exit_code != 0
+    assert needle in result.output

@@ -1,0 +1,193 @@
+"""Training end to end on toy shards (CPU, ``tiny`` at 32x512): loss, logs, checkpoints, exact resume,
+NaN stop, torchrun with two gloo processes, and the eval / predict commands on the trained run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+from click.testing import CliRunner
+from test_data import write_toy_shards
+
+from cli.eval import main as eval_main
+from cli.predict import main as predict_main
+from cli.train import main as train_main
+from onebev_model import OneBEV
+from onebev_model.train_config import PRESETS, TrainConfig, parse_value, resolve
+from onebev_model.training import TrainingDiverged, WarmupCosine, train
+from stitcher.errors import OneBevError
+from stitcher.preview import prediction_figure_size_px
+
+# Two optimiser steps per epoch on four frames; a high drop-path rate makes the losses depend on the RNG state.
+TOY_OPTIONS = {"input_size": "32x512", "epochs": "3", "num_workers": "0", "warmup_epochs": "0",
+               "cosine_epochs": "6", "drop_path_rate": "0.5"}
+
+
+def losses(run: Path) -> list[float]:
+    with (run / "train_log.csv").open() as handle:
+        return [float(row["loss"]) for row in csv.DictReader(handle)]
+
+
+def checkpoint(run: Path, name: str = "last.pt") -> dict:
+    return torch.load(run / name, map_location="cpu", weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory) -> Path:
+    return write_toy_shards(tmp_path_factory.mktemp("toy"), {"train": 4, "val": 2})
+
+
+@pytest.fixture(scope="module")
+def trained(toy, tmp_path_factory) -> Path:
+    """Three epochs of two optimiser steps, evaluated after each."""
+    run = tmp_path_factory.mktemp("run")
+    train(toy, run, resolve("tiny", TOY_OPTIONS), device="cpu")
+    return run
+
+
+def test_schedule_warms_up_linearly_then_follows_a_cosine():
+    schedule = WarmupCosine(warmup_steps=10, cosine_steps=20, factor=0.1)
+    assert schedule(0) == pytest.approx(0.1)
+    assert schedule(5) == pytest.approx(0.55)
+    assert schedule(10) == pytest.approx(1.0)
+    assert schedule(20) == pytest.approx(0.5)
+    assert schedule(30) == pytest.approx(0.0, abs=1e-12) and schedule(40) == pytest.approx(0.0, abs=1e-12)
+    values = [schedule(s) for s in range(10, 31)]
+    assert all(a >= b for a, b in zip(values, values[1:]))
+
+
+def test_presets_follow_the_released_schedules():
+    nuscenes, deep = PRESETS["nuscenes-360"], PRESETS["deepaccident-360"]
+    assert (nuscenes.lr, nuscenes.warmup_epochs, nuscenes.cosine_epochs, nuscenes.epochs) == (5e-4, 22, 28, 50)
+    assert (deep.lr, deep.warmup_epochs, deep.cosine_epochs, deep.epochs) == (8e-4, 2, 48, 50)
+    for cfg in (nuscenes, deep):
+        assert cfg.input_size == (180, 3200) and cfg.batch_size == 2 and cfg.grad_clip == 35
+        assert cfg.warmup_factor == 0.1 and cfg.weight_decay == 0.01 and cfg.betas == (0.9, 0.999)
+
+
+def test_overrides_are_parsed_and_checked():
+    cfg = resolve("nuscenes-360", {"input_size": "90x1600", "betas": "0.8,0.9", "mirror_augment": "yes",
+                                   "lr": "1e-4"})
+    assert (cfg.input_size, cfg.betas, cfg.mirror_augment, cfg.lr) == ((90, 1600), (0.8, 0.9), True, 1e-4)
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(OneBevError, match="--input-size"):
+        parse_value("input_size", "big")
+    with pytest.raises(OneBevError, match="amp"):
+        resolve("tiny", {"amp": "fp8"})
+    with pytest.raises(OneBevError, match="nuscenes-360, deepaccident-360, tiny"):
+        resolve("imagenet")
+
+
+def test_short_training_lowers_the_loss(trained):
+    values = losses(trained)
+    assert len(values) == 6 and all(math.isfinite(v) for v in values)
+    assert sum(values[-2:]) < sum(values[:2])  # last epoch against the first
+
+
+def test_run_folder_has_config_metrics_and_checkpoints(trained):
+    config = json.loads((trained / "config.json").read_text())
+    assert TrainConfig.from_dict(config["train"]) == resolve("tiny", TOY_OPTIONS)
+    assert config["model"]["input_size"] == [32, 512] and config["steps_per_epoch"] == 2
+    records = [json.loads(line) for line in (trained / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in records] == [1, 2, 3] and [r["step"] for r in records] == [2, 4, 6]
+    assert all(r["frames"] == 2 and set(r["iou@max"]) == set(config["classes"]) for r in records)
+    last, best = checkpoint(trained), checkpoint(trained, "best.pt")
+    assert (last["epoch"], last["step"]) == (3, 6)
+    assert best["best_miou"] == max(r["miou@max"] for r in records)
+    assert records[best["epoch"] - 1]["miou@max"] == best["best_miou"]
+    assert last["label_prior"].shape == (6, 200, 200)
+
+
+def test_resume_continues_with_the_same_losses_and_weights(toy, trained, tmp_path):
+    # The schedule depends on warm-up and cosine lengths, not on --epochs: stopping after 2 epochs
+    # and resuming to 3 must replay the uninterrupted run.
+    train(toy, tmp_path, resolve("tiny", {**TOY_OPTIONS, "epochs": "2"}), device="cpu")
+    assert checkpoint(tmp_path)["epoch"] == 2
+    result = CliRunner().invoke(train_main, ["--data", str(toy), "--out", str(tmp_path), "--resume",
+                                             "--epochs", "3", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    assert losses(tmp_path) == pytest.approx(losses(trained), abs=1e-6)
+    resumed, straight = checkpoint(tmp_path)["model"], checkpoint(trained)["model"]
+    assert all(torch.allclose(resumed[k].float(), straight[k].float(), atol=1e-6) for k in straight)
+
+
+def test_nan_loss_stops_and_leaves_the_last_checkpoint(toy, trained, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    before = (run / "last.pt").read_bytes()
+    monkeypatch.setattr(OneBEV, "loss", lambda self, logits, targets: logits.sum() * float("nan"))
+    cfg = resolve("tiny", {**TOY_OPTIONS, "epochs": "4"})
+    with pytest.raises(TrainingDiverged, match=r"nan at epoch 4, step 7.*last\.pt \(after epoch 3\) is intact"):
+        train(toy, run, cfg, device="cpu", resume=True)
+    assert (run / "last.pt").read_bytes() == before
+
+
+def test_train_command_errors_are_one_line(toy, tmp_path):
+    runner = CliRunner()
+    unknown = runner.invoke(train_main, ["--data", str(toy), "--config", "big", "--out", str(tmp_path)])
+    assert unknown.exit_code != 0 and "choose one of nuscenes-360, deepaccident-360, tiny" in unknown.output
+    nothing = runner.invoke(train_main, ["--data", str(toy), "--out", str(tmp_path / "none"), "--resume"])
+    assert nothing.exit_code != 0 and "--resume" in nothing.output and "config.json" in nothing.output
+    (tmp_path / "config.json").write_text(json.dumps({"train": resolve("tiny").to_dict()}))
+    no_checkpoint = runner.invoke(train_main, ["--data", str(toy), "--out", str(tmp_path), "--resume"])
+    assert no_checkpoint.exit_code != 0 and "no checkpoint at" in no_checkpoint.output
+    bad_data = runner.invoke(train_main, ["--data", str(tmp_path), "--config", "tiny", "--out", str(tmp_path)])
+    assert bad_data.exit_code != 0 and "manifest.json" in bad_data.output
+    assert all(len(r.output.strip().splitlines()) == 1 for r in (unknown, nothing, no_checkpoint, bad_data))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error given when no GPU is present")
+def test_asking_for_a_missing_gpu_is_an_error(toy, tmp_path):
+    result = CliRunner().invoke(train_main, ["--data", str(toy), "--config", "tiny", "--out", str(tmp_path),
+                                             "--device", "cuda"])
+    assert result.exit_code != 0 and "--device cuda" in result.output
+
+
+def test_eval_command_reproduces_the_training_evaluation(toy, trained, tmp_path):
+    report = tmp_path / "scores.json"
+    result = CliRunner().invoke(eval_main, ["--data", str(toy), "--checkpoint", str(trained / "last.pt"),
+                                            "--json", str(report), "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    scores = json.loads(report.read_text())
+    logged = json.loads((trained / "metrics.jsonl").read_text().splitlines()[-1])
+    assert scores["miou@max"] == pytest.approx(logged["miou@max"], abs=1e-9)
+    assert scores["iou@0.5"] == pytest.approx(logged["iou@0.5"], abs=1e-9)
+    assert scores["prior"]["miou@max"] == pytest.approx(logged["prior_miou@max"])
+    assert scores["frames"] == 2
+    assert "prior IoU@max" in result.output and "divider" in result.output
+
+
+def test_predict_command_draws_prediction_and_truth(toy, trained, tmp_path):
+    picture = tmp_path / "bev.png"
+    result = CliRunner().invoke(predict_main, ["--checkpoint", str(trained / "best.pt"), "--data", str(toy),
+                                               "--split", "val", "--index", "1", "--out", str(picture),
+                                               "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    height, width = cv2.imread(str(picture)).shape[:2]
+    assert (width, height) == prediction_figure_size_px(with_pano=True, with_gt=True)
+    outside = CliRunner().invoke(predict_main, ["--checkpoint", str(trained / "best.pt"), "--data", str(toy),
+                                                "--index", "2", "--out", str(picture)])
+    assert outside.exit_code != 0 and "--index" in outside.output
+
+
+def test_torchrun_two_processes_train_and_write_one_checkpoint(toy, tmp_path):
+    run = tmp_path / "run"
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+               str(Path(sys.executable).with_name("onebev-train")), "--data", str(toy), "--config", "tiny",
+               "--out", str(run), "--device", "cpu", "--input-size", "32x512", "--epochs", "1",
+               "--num-workers", "0"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("epoch 1: mean loss") == 1  # rank 0 alone reports
+    saved = checkpoint(run)
+    assert (saved["epoch"], saved["step"]) == (1, 1) and len(saved["rng"]) == 2
+    assert json.loads((run / "metrics.jsonl").read_text())["frames"] == 2
+    assert sorted(p.name for p in run.glob("*.pt")) == ["best.pt", "last.pt"]
