@@ -33,7 +33,7 @@ def build_options(command: Callable) -> Callable:
         click.option("--splits", default=None, metavar="A,B",
                      help="Comma-separated splits [default: every split of the dataset version]."),
         click.option("--workers", type=click.IntRange(min=1), default=None,
-                     help="Worker processes [default: all cores]."),
+                     help="Worker processes [default: the cores this process may use]."),
         click.option("--shard-size", type=click.IntRange(min=1), default=256, show_default=True,
                      help="Frames per shard (the work unit of workers and --part)."),
         click.option("--geometry", type=click.Choice(GEOMETRIES), default="paper", show_default=True,

@@ -31,15 +31,16 @@ def _write_json(path: Path, report: dict) -> None:
 @click.option("--split", default="val", show_default=True)
 @click.option("--json", "json_path", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="also write the scores as JSON")
+@click.option("--baseline", is_flag=True,
+              help="also score the prior baseline: each class's mean training mask, whatever the image")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="default: the training config's")
 @click.option("--num-workers", type=click.IntRange(min=0), default=None, help="default: the training config's")
-def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, device: str, batch_size: int | None,
-         num_workers: int | None) -> None:
+def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, baseline: bool, device: str,
+         batch_size: int | None, num_workers: int | None) -> None:
     """Score CHECKPOINT on a split: dataset-level IoU per class at thresholds 0.35..0.65.
 
-    IoU@max takes each class's best threshold (the paper's number), IoU@0.5 a fixed one. The prior
-    baseline predicts each class's mean training mask everywhere, whatever the image.
+    IoU@max takes each class's best threshold (the paper's number), IoU@0.5 a fixed one.
     """
     try:
         saved = load_checkpoint(checkpoint)
@@ -53,17 +54,21 @@ def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, devic
         scores, prior = evaluate(model, dataset, batch_size=batch_size or cfg.eval_batch_size,
                                  num_workers=cfg.num_workers if num_workers is None else num_workers,
                                  device=torch_device, autocast=autocast_context(cfg, torch_device),
-                                 prior=saved["label_prior"], reporter=BarReporter())
+                                 prior=saved["label_prior"] if baseline else None, reporter=BarReporter())
     except OneBevError as error:
         raise click.ClickException(str(error)) from None
     classes = list(dataset.classes)
     report = scores.summary(classes)
-    baseline = prior.summary(classes)
+    rows = {"OneBEV IoU@max": (report["iou@max"], report["miou@max"]),
+            "OneBEV IoU@0.5": (report["iou@0.5"], report["miou@0.5"])}
+    extra = {"checkpoint": str(checkpoint), "split": split}
+    if prior is not None:
+        extra["prior"] = prior.summary(classes)
+        rows["prior IoU@max"] = (extra["prior"]["iou@max"], extra["prior"]["miou@max"])
     click.echo(f"{checkpoint} on {data} / {split}: {report['frames']} frames")
-    click.echo(format_table(classes, {
-        "OneBEV IoU@max": (report["iou@max"], report["miou@max"]),
-        "OneBEV IoU@0.5": (report["iou@0.5"], report["miou@0.5"]),
-        "prior IoU@max": (baseline["iou@max"], baseline["miou@max"]),
-    }))
+    click.echo(format_table(classes, rows))
+    if prior is not None:
+        click.echo(f"mIoU@max: OneBEV {100 * report['miou@max']:.1f} vs prior baseline "
+                   f"{100 * extra['prior']['miou@max']:.1f}")
     if json_path is not None:
-        _write_json(json_path, {**report, "prior": baseline, "checkpoint": str(checkpoint), "split": split})
+        _write_json(json_path, {**report, **extra})

@@ -6,6 +6,7 @@ import json
 from collections.abc import Callable
 
 import click
+import numpy as np
 from tqdm import tqdm
 
 from stitcher.errors import OneBevError
@@ -22,6 +23,17 @@ def _image_size(ctx: click.Context, param: click.Parameter, value: str) -> tuple
     return width, height
 
 
+def _png_path(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    """Refuse a ``--preview`` name that is not ``*.png`` before minutes of synthesis, not after."""
+    if value is not None and not value.lower().endswith(".png"):
+        raise click.BadParameter(f"{value!r}: the contact sheet is a PNG, name it FILE.png")
+    return value
+
+
+_PREVIEW = click.option("--preview", type=click.Path(dir_okay=False), default=None, callback=_png_path,
+                        help="Also write a contact sheet (FILE.png) of the first key frame: six cameras and its map.")
+
+
 def _progress_bar(unit: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
     """A ``progress(done, total)`` callback drawing a tqdm bar (off without a terminal), and its closer."""
     bar: list[tqdm] = []
@@ -34,14 +46,22 @@ def _progress_bar(unit: str) -> tuple[Callable[[int, int], None], Callable[[], N
     return update, lambda: bar and bar[0].close()
 
 
-def _run(make: Callable[..., dict], unit: str, **kwargs) -> None:
+def _run(make: Callable[..., dict], unit: str, preview: str | None, sheet: Callable[[], np.ndarray],
+         **kwargs) -> None:
+    """Synthesise with a progress bar, then write the contact sheet ``sheet()`` to ``preview`` if asked."""
+    from stitcher.synth.contact_sheet import write_contact_sheet
+
     update, close = _progress_bar(unit)
     try:
-        summary = make(progress=update, **kwargs)
+        try:
+            summary = make(progress=update, **kwargs)
+        finally:
+            close()
+        if preview is not None:
+            write_contact_sheet(preview, sheet())
+            summary["preview"] = preview
     except OneBevError as error:
         raise click.ClickException(str(error)) from None
-    finally:
-        close()
     click.echo(json.dumps(summary, indent=1))
 
 
@@ -62,11 +82,14 @@ def main() -> None:
 @click.option("--gt-pano", type=click.Path(file_okay=False), default=None,
               help="Folder for the ideal 600x9600 panorama of every key frame (<sample_token>.png).")
 @click.option("--synchronous", is_flag=True, help="Render every camera from the lidar's ego pose.")
-def nuscenes(out, seed, version, scenes, frames_per_scene, image_size, gt_pano, synchronous) -> None:
+@_PREVIEW
+def nuscenes(out, seed, version, scenes, frames_per_scene, image_size, gt_pano, synchronous, preview) -> None:
     """A nuScenes-format root (13 tables, map expansion, camera JPEGs, lidar)."""
+    from stitcher.synth.contact_sheet import nuscenes_contact_sheet
     from stitcher.synth.nuscenes import make_nuscenes
 
-    _run(make_nuscenes, "frame", out_dir=out, seed=seed, version=version, scenes=scenes,
+    _run(make_nuscenes, "frame", preview, lambda: nuscenes_contact_sheet(out, version)[0],
+         out_dir=out, seed=seed, version=version, scenes=scenes,
          frames_per_scene=frames_per_scene, image_size=image_size, gt_pano_dir=gt_pano, synchronous=synchronous)
 
 
@@ -81,10 +104,12 @@ def nuscenes(out, seed, version, scenes, frames_per_scene, image_size, gt_pano, 
 @click.option("--image-size", default="1600x900", show_default=True, callback=_image_size, help="Camera WxH pixels.")
 @click.option("--bev-size", default=1200, show_default=True, type=click.IntRange(min=10),
               help="BEV_instance_camera side in pixels (0.1 m each).")
-def deepaccident(out, seed, n_train, n_val, n_test, frames_per_scenario, image_size, bev_size) -> None:
+@_PREVIEW
+def deepaccident(out, seed, n_train, n_val, n_test, frames_per_scenario, image_size, bev_size, preview) -> None:
     """A DeepAccident-format root (ego_vehicle cameras, calib, labels, BEV_instance_camera)."""
+    from stitcher.synth.contact_sheet import deepaccident_contact_sheet
     from stitcher.synth.deepaccident import make_deepaccident
 
     counts = {"train": n_train, "val": n_val, **({"test": n_test} if n_test else {})}
-    _run(make_deepaccident, "frame", out_dir=out, seed=seed, scenarios_per_split=counts,
-         frames_per_scenario=frames_per_scenario, image_size=image_size, bev_size=bev_size)
+    _run(make_deepaccident, "frame", preview, lambda: deepaccident_contact_sheet(out)[0], out_dir=out, seed=seed,
+         scenarios_per_split=counts, frames_per_scenario=frames_per_scenario, image_size=image_size, bev_size=bev_size)

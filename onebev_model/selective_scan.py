@@ -43,7 +43,7 @@ def _mamba_selective_scan() -> Callable[..., Tensor] | None:
     """mamba-ssm's CUDA `selective_scan_fn`, or None when it is not installed."""
     try:
         from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as mamba_fn
-    except ImportError:
+    except (ImportError, OSError):  # not installed, or its CUDA extension does not load
         return None
     return mamba_fn
 
@@ -67,14 +67,14 @@ class _CoreScan(torch.autograd.Function):
     """y_t = sum_n C_t h_t with h_t = exp(delta_t A) h_{t-1} + delta_t B_t u_t; saves chunk-entry states only."""
 
     @staticmethod
-    def forward(ctx, u, delta, A, B, C, chunk: int, kernels: _Kernels):  # noqa: D102 (autograd hook)
+    def forward(ctx, u, delta, A, B, C, chunk: int, kernels: _Kernels):
         y, h_entry = kernels.forward(u, delta, A, B, C, chunk)
         ctx.save_for_backward(u, delta, A, B, C, h_entry)
         ctx.chunk, ctx.kernels = chunk, kernels
         return y
 
     @staticmethod
-    def backward(ctx, gy):  # noqa: D102 (autograd hook)
+    def backward(ctx, gy):
         grads = ctx.kernels.backward(gy, *ctx.saved_tensors, ctx.chunk)
         return (*grads, None, None)
 
@@ -121,19 +121,19 @@ def selective_scan_fn(
         raise ValueError(f"selective_scan_fn: chunk_size must be a positive int, got {chunk_size!r}")
     y = _CoreScan.apply(u_, delta_, A_, B_, C_, chunk, _KERNELS[chosen])
     if D is not None:
-        y = y + D.to(dtype)[:, None] * u_
+        y = torch.addcmul(y, D.to(dtype)[:, None], u_)
     if z is not None:
         y = y * F.silu(z.to(dtype))
     return y.to(u.dtype)
 
 
 def _check_backend(backend: str, device: torch.device) -> None:
+    if backend not in _KERNELS and backend != "mamba_ssm":
+        raise ValueError(f"selective_scan_fn: unknown backend {backend!r} (auto, numba, torch, mamba_ssm)")
     if backend == "numba" and device.type != "cpu":
         raise ValueError(f"selective_scan_fn: backend 'numba' needs CPU tensors, got {device}")
     if backend == "mamba_ssm" and (device.type != "cuda" or _mamba_selective_scan() is None):
         raise ValueError(f"selective_scan_fn: backend 'mamba_ssm' needs mamba_ssm installed and CUDA tensors, got {device}")
-    if backend not in ("numba", "torch", "mamba_ssm"):
-        raise ValueError(f"selective_scan_fn: unknown backend {backend!r} (auto, numba, torch, mamba_ssm)")
 
 
 def _check_shapes(u, delta, A, B, C, D, z, delta_bias) -> None:

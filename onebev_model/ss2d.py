@@ -20,21 +20,26 @@ DIRECTIONS = 4
 
 def cross_scan(x: torch.Tensor) -> torch.Tensor:
     """(B, C, H, W) -> (B, 4, C, H*W): row-major, column-major, and both reversed."""
-    rows = x.flatten(2)
-    cols = x.transpose(2, 3).flatten(2)
-    forward = torch.stack([rows, cols], dim=1)
-    return torch.cat([forward, forward.flip(-1)], dim=1)
+    batch, channels, height, width = x.shape
+    # Written in place into one buffer: the scan inputs are the biggest tensors of a block.
+    xs = x.new_empty(batch, 4, channels, height * width)
+    xs[:, 0] = x.flatten(2)
+    xs[:, 1].view(batch, channels, width, height).copy_(x.transpose(2, 3))
+    xs[:, 2:] = xs[:, :2].flip(-1)
+    return xs
 
 
 def cross_merge(ys: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """(B, 4, C, H*W) -> (B, C, H*W) row-major: undo each direction's ordering and sum.
+    """(B, 4, C, H*W) -> (B, H, W, C) channel-last: undo each direction's ordering and sum.
 
-    The adjoint of :func:`cross_scan`, so ``cross_merge(cross_scan(x))`` is ``4 * x``.
+    The adjoint of :func:`cross_scan` (up to the layout), so it maps ``cross_scan(x)`` to ``4 * x``.
     """
+    batch, _, channels, _ = ys.shape
     both = ys[:, :2] + ys[:, 2:].flip(-1)
-    batch, _, channels, length = ys.shape
-    cols = both[:, 1].view(batch, channels, width, height).transpose(2, 3).reshape(batch, channels, length)
-    return both[:, 0] + cols
+    rows = both[:, 0].view(batch, channels, height, width).permute(0, 2, 3, 1)
+    cols = both[:, 1].view(batch, channels, width, height).permute(0, 3, 2, 1)
+    # A contiguous first operand makes the sum contiguous channel-last, what LayerNorm and Linear want.
+    return rows.contiguous() + cols
 
 
 def _time_step_bias(channels: int, dt_min: float = 1e-3, dt_max: float = 0.1, dt_floor: float = 1e-4) -> torch.Tensor:
@@ -79,7 +84,7 @@ class SS2D(nn.Module):
         x, z = self.in_proj(x).chunk(2, dim=-1)
         x = F.silu(self.conv2d(x.permute(0, 3, 1, 2)))
         y = self._scan(cross_scan(x)).view(batch, DIRECTIONS, self.inner, length)
-        y = cross_merge(y, height, width).transpose(1, 2).reshape(batch, height, width, self.inner).to(out_dtype)
+        y = cross_merge(y, height, width).to(out_dtype)
         return self.out_proj(self.out_norm(y) * F.silu(z))
 
     def _scan(self, xs: torch.Tensor) -> torch.Tensor:

@@ -96,10 +96,11 @@ PRESETS: dict[str, TrainConfig] = {
     "deepaccident-360": TrainConfig(
         model="onebev-deepaccident", input_size=(180, 3200), epochs=50, lr=8e-4, warmup_epochs=2, cosine_epochs=48,
     ),
-    # Sized so that the synthetic nuScenes-360 set is learnt in a few minutes on 2 CPU cores.
+    # Sized so that the synthetic nuScenes-360 set (onebev-synth, v1.0-mini splits, 64 + 16 frames) is
+    # learnt in a few minutes on 2 CPU cores.
     "tiny": TrainConfig(
         model="onebev-tiny", input_size=(64, 1024), epochs=6, lr=2e-3, warmup_epochs=0.5, cosine_epochs=5.5,
-        batch_size=2, eval_batch_size=4, num_workers=1, amp="off",
+        batch_size=2, eval_batch_size=4, num_workers=1, amp="off", train_split="mini_train", val_split="mini_val",
     ),
 }
 

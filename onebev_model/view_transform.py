@@ -82,9 +82,9 @@ class SampleEmbed(nn.Module):
         """value (B, C, H_f, W_f), grid (B, rows*cols, P*P, 2) as from :class:`MVTSampling`."""
         batch, channels, height, width = value.shape
         dim, count = self.proj.out_channels, grid.shape[2]
-        taps = self.proj.weight.flatten(2).permute(2, 0, 1).reshape(count * dim, channels, 1, 1)
+        taps = self.proj.weight.flatten(2).permute(2, 0, 1).reshape(count * dim, channels)
         with autocast_off(value.device):
-            projected = F.conv2d(value.float(), taps.float()).view(batch, count, dim, height, width)
+            projected = torch.matmul(taps.float(), value.float().flatten(2)).view(batch, count, dim, height, width)
             tokens = self.proj.bias.float().view(1, dim, 1, 1)
             for s in range(count):
                 # A (rows, cols) grid per tap keeps grid_sample's vectorised inner loop long.

@@ -50,7 +50,7 @@ class VSSStage(nn.Sequential):
 
 def drop_path_schedule(rate: float, depth: int) -> list[float]:
     """Per-block stochastic depth rising linearly from 0 to ``rate`` over ``depth`` blocks."""
-    return torch.linspace(0.0, rate, depth, device="cpu").tolist()
+    return torch.linspace(0.0, rate, depth, device="cpu").tolist()  # cpu: also under a meta-device build
 
 
 def init_vssm_weights(module: nn.Module) -> None:

@@ -12,8 +12,11 @@ Stages, all driven by :func:`prepare_build` then :func:`run_build`:
    matches the plan and the shard file has the size the receipt records. Shard files appear only
    by atomic rename, and receipts are written after the rename, so a killed build never leaves
    anything that passes this check half-written.
-4. Workers build whole shards (decode x6 -> stitch -> encode -> label per frame), report each frame
-   to the parent for progress, commit the shard and write its receipt.
+4. Each distinct rig's lookup table is built or loaded once (so workers never race to build one),
+   then workers build whole shards (decode x6 -> stitch -> encode -> label per frame), report each
+   frame to the parent for progress, commit the shard and write its receipt. Several workers are
+   processes forked from a fork server that imported the libraries once (no fork of a parent
+   holding threads or the dataset tables); one worker runs in-process.
 5. Whichever run finds every planned shard complete writes ``manifest.json`` from the receipts.
 """
 
@@ -36,22 +39,26 @@ import cv2
 import numba
 import numpy as np
 
-from stitcher.codec import decode_image, encode_panorama
 from stitcher.camera import Rig
+from stitcher.codec import CODECS, decode_image, encode_panorama
 from stitcher.errors import DataError, OneBevError
+from stitcher.lut import METHODS as GEOMETRIES
 from stitcher.lut import get_lookup_table
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
 from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
 from stitcher.sources.base import DataSource, FrameRef
 
-GEOMETRIES = ("paper", "calibrated")
-CODECS = ("jpeg", "png")
 STATE_DIR = ".build"
 PLAN_FILE = "plan.json"
 RECEIPT_DIR = "done"
 
 Progress = Callable[[int, int], None]
 """Progress callback: (frames built, frames skipped) since the previous call."""
+
+
+def available_cores() -> int:
+    """Cores this process may run on (a SLURM or cgroup allocation, not the whole node)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 @dataclass(frozen=True)
@@ -88,7 +95,7 @@ class BuildOptions:
     shard_size: int = 256
     limit: int | None = None
     skip_bad: bool = False
-    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    workers: int = field(default_factory=available_cores)
     part: Part = Part()
     cache_dir: Path | None = None
 
@@ -265,10 +272,10 @@ def prepare_build(source: DataSource, out_dir: str | os.PathLike, *, options: Bu
     Raises OneBevError for bad splits/options, an empty plan, or an OUT built with other options.
     """
     out = Path(out_dir).absolute()
-    chosen = tuple(splits) if splits else source.default_splits()
+    chosen = tuple(dict.fromkeys(splits)) if splits else source.default_splits()
     frames = source.plan(chosen, options.limit)
     if not any(frames.values()):
-        raise DataError(f"{', '.join(chosen)}: no frames to build in these splits")
+        raise DataError(f"--splits {','.join(chosen)}: no frames to build in these splits")
     base = _digest([source.dataset, list(source.classes), _source_entry(source, chosen, options),
                     options.content()])
     shards = plan_shards(frames, options.shard_size, base)
@@ -372,7 +379,7 @@ def _distinct_rigs(shards: Iterable[ShardPlan]) -> list[Rig]:
     return list(rigs.values())
 
 
-def _run_pool(state: _Worker, todo: list[ShardPlan], workers: int, progress: Progress) -> None:
+def _run_pool(state: _Worker, todo: list[ShardPlan], workers: int, progress: Progress | None) -> list[Receipt]:
     """Tables first (one worker per distinct rig), then shards; the first error aborts the rest."""
     context = multiprocessing.get_context("forkserver")
     # The fork server imports the heavy modules once; each worker then starts as a cheap fork.
@@ -382,29 +389,37 @@ def _run_pool(state: _Worker, todo: list[ShardPlan], workers: int, progress: Pro
     def drain() -> None:
         while True:
             try:
-                progress(*events.get_nowait())
+                event = events.get_nowait()
             except queue.Empty:
                 return
+            if progress is not None:
+                progress(*event)
 
     with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
                              initargs=(state, events, abort)) as pool:
         for future in [pool.submit(_run_table, rig) for rig in _distinct_rigs(todo)]:
             future.result()
         pending: set[Future] = {pool.submit(_run_shard, shard) for shard in todo}
+        receipts: list[Receipt] = []
         failure: BaseException | None = None
         while pending:
             done, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
             drain()
             for future in done:
+                if future.cancelled():
+                    continue
                 error = future.exception()
-                if error is not None and not isinstance(error, _Aborted) and failure is None:
+                if error is None:
+                    receipts.append(future.result())
+                elif failure is None and not isinstance(error, _Aborted):
                     failure = error
                     abort.set()
                     for other in pending:
                         other.cancel()
-        drain()
+    drain()  # the workers have exited, so every event they queued has arrived
     if failure is not None:
         raise failure
+    return receipts
 
 
 def run_build(prepared: PreparedBuild, *, progress: Progress | None = None) -> BuildSummary:
@@ -414,32 +429,24 @@ def run_build(prepared: PreparedBuild, *, progress: Progress | None = None) -> B
     """
     start = time.perf_counter()
     options, out = prepared.options, prepared.out_dir
-    counts = [0, 0]
-
-    def count(built: int, skipped: int) -> None:
-        counts[0] += built
-        counts[1] += skipped
-        if progress is not None:
-            progress(built, skipped)
-
     for shard in prepared.todo:
         _remove_stale_temporaries(out, shard)
     state = _Worker(prepared.source, out, options)
     workers = min(options.workers, len(prepared.todo))
     if workers > 1:
-        _run_pool(state, prepared.todo, workers, count)
+        built = _run_pool(state, prepared.todo, workers, progress)
     else:  # in-process: no start-up cost, and the tables stay in this process's memory cache
-        state.report = count
+        state.report = progress
         for rig in _distinct_rigs(prepared.todo):
             state.table(rig)
-        for shard in prepared.todo:
-            state.shard(shard)
+        built = [state.shard(shard) for shard in prepared.todo]
     receipts = {s.ordinal: _receipt(out, s) for s in prepared.shards}
     missing = sum(r is None for r in receipts.values())
     if missing == 0:
         write_manifest(out, _manifest(prepared, receipts))
     return BuildSummary(
-        splits=_split_summaries(prepared, receipts), built_frames=counts[0], skipped_frames=counts[1],
+        splits=_split_summaries(prepared, receipts), built_frames=sum(r.frames for r in built),
+        skipped_frames=sum(len(r.skipped) for r in built),
         built_shards=len(prepared.todo), kept_shards=len(prepared.kept), missing_shards=missing,
         manifest_written=missing == 0, wall_s=time.perf_counter() - start,
     )

@@ -9,12 +9,14 @@ vehicle as a dot at the centre and an arrow pointing forward.
 
 from __future__ import annotations
 
+import functools
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import matplotlib.style
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
@@ -148,6 +150,17 @@ def prediction_figure(pano_bgr: np.ndarray | None, pred_masks: np.ndarray, gt_ma
     _bev_figure(pano_bgr, panels, dataset, classes, out_path, title, range_m)
 
 
+def _default_style(draw: Callable[..., None]) -> Callable[..., None]:
+    """Draw with matplotlib's default style: importing the nuScenes devkit switches the global style
+    to seaborn-whitegrid, which would put grid lines over the maps."""
+    @functools.wraps(draw)
+    def drawn_in_default_style(*args, **kwargs) -> None:
+        with matplotlib.style.context("default"):
+            draw(*args, **kwargs)
+    return drawn_in_default_style
+
+
+@_default_style
 def _bev_figure(pano_bgr: np.ndarray | None, panels: list[tuple[str, np.ndarray]], dataset: str,
                 classes: Sequence[str], out_path: str | Path, title: str,
                 range_m: Sequence[float] | None) -> None:
@@ -210,6 +223,7 @@ def ratio_chart_size_px(n_classes: int) -> tuple[int, int]:
     return max(800, 160 + 55 * n_classes), 520
 
 
+@_default_style
 def ratio_chart(dataset: str, classes: Sequence[str], pixel_ratio: np.ndarray, presence_ratio: np.ndarray,
                 frames: int, out_path: str | Path) -> None:
     """Write the paper's Figure 5 for one dataset: pixel and presence ratio (%) of each class as bars.

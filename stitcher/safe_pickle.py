@@ -2,7 +2,7 @@
 
 ``pickle.load`` imports and calls whatever a file names, so a downloaded pickle could run anything.
 This unpickler resolves only the globals that numpy arrays, dtypes and scalars need (plus the bytes
-helper protocol 2 uses for array buffers); dicts, lists, tuples, str, bytes, int, float, bool and None
+helpers of protocols 0-2, which array buffers use); dicts, lists, tuples, str, bytes, int, float, bool and None
 are pickle opcodes and need none. Any other global is refused before it is imported.
 """
 
@@ -37,7 +37,10 @@ ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
        for module, name in (("multiarray", "_reconstruct"), ("multiarray", "scalar"), ("numeric", "_frombuffer"))},
     ("numpy", "ndarray"): np.ndarray,
     ("numpy", "dtype"): np.dtype,
-    ("_codecs", "encode"): codecs.encode,  # protocol 2 stores bytes as encode(latin-1 str)
+    # Protocols 0-2 store bytes as encode(latin-1 str), empty bytes as bytes() (Python 2 module name).
+    ("_codecs", "encode"): codecs.encode,
+    ("builtins", "bytes"): bytes,
+    ("__builtin__", "bytes"): bytes,
 }
 
 

@@ -7,7 +7,6 @@ order by ``splits``, samples by the ``next`` chain, labels by ``NuScenesMap.get_
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -21,7 +20,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from click.testing import CliRunner, Result
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.splits import create_splits_scenes
@@ -30,9 +29,7 @@ from pyquaternion import Quaternion
 from cli.build import main
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
 from stitcher.codec import decode_panorama
-from stitcher.errors import DataError
 from stitcher.shards import file_sha256, read_manifest
-from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.sources.nuscenes_map import patch_devkit_multilinestring
 from stitcher.synth import make_nuscenes
 
@@ -63,20 +60,21 @@ def devkit(synth_root) -> NuScenes:
     return NuScenes("v1.0-mini", str(synth_root), verbose=False)
 
 
-def build(*args: str) -> "click.testing.Result":  # noqa: F821
+def build(*args: str) -> Result:
+    """``onebev-build nuscenes ARGS`` in this process."""
     return CliRunner().invoke(main, ["nuscenes", *args], catch_exceptions=False)
 
 
-def common(root: Path, out: Path, *extra: str) -> list[str]:
+def common(root: Path, out: Path, *extra: str, workers: int = 1) -> list[str]:
     return ["--root", str(root), "--version", "v1.0-mini", "--out", str(out), "--shard-size", str(SHARD_SIZE),
-            "--workers", "1", *extra]
+            "--workers", str(workers), *extra]
 
 
 @pytest.fixture(scope="session")
 def reference_build(synth_root, tmp_path_factory) -> Path:
     """An uninterrupted two-worker build with default options: the shards every other build is compared to."""
     out = tmp_path_factory.mktemp("reference") / "out"
-    result = build(*common(synth_root, out)[:-2], "--workers", "2")
+    result = build(*common(synth_root, out, workers=2))
     assert result.exit_code == 0, result.output
     return out
 
@@ -259,8 +257,8 @@ def test_wrong_root(tmp_path) -> None:
 
 
 def test_unknown_version(synth_root, tmp_path) -> None:
-    with pytest.raises(DataError, match="--version v2.0-mini"):
-        NuScenesSource(synth_root, "v2.0-mini")
+    result = build("--root", str(synth_root), "--version", "v2.0-mini", "--out", str(tmp_path / "out"))
+    assert_fails_naming(result, "--version v2.0-mini")
 
 
 def test_missing_version_folder_lists_found(broken_root, tmp_path) -> None:
@@ -296,13 +294,21 @@ def a_camera_image(nusc: NuScenes, root: Path, split: str, position: int) -> tup
     return token, root / data["filename"]
 
 
-@pytest.mark.parametrize("damage", ["missing", "corrupt"])
-def test_bad_image_aborts_naming_the_file(broken_root, devkit, tmp_path, damage: str) -> None:
+@pytest.mark.parametrize("damage, workers", [("missing", 1), ("corrupt", 2)])
+def test_bad_image_aborts_naming_the_file(broken_root, devkit, tmp_path, damage: str, workers: int) -> None:
     out = tmp_path / "out"
     _, image = a_camera_image(devkit, broken_root, "mini_train", SHARD_SIZE + 1)  # in the second shard
-    image.unlink() if damage == "missing" else image.write_bytes(image.read_bytes()[:500])
-    assert_fails_naming(build(*common(broken_root, out)), str(image), out)
-    assert [p.relative_to(out).as_posix() for p in shard_files(out)] == ["mini_train/shard-00000.h5"]
+    if damage == "missing":
+        image.unlink()
+    else:
+        image.write_bytes(image.read_bytes()[:500])
+    assert_fails_naming(build(*common(broken_root, out, workers=workers)), str(image), out)
+    complete = [p.relative_to(out).as_posix() for p in shard_files(out)]
+    if workers == 1:  # one process: the shard before the bad frame was committed, nothing after it
+        assert complete == ["mini_train/shard-00000.h5"]
+    else:  # the other worker may or may not have finished its shard before the abort
+        assert "mini_train/shard-00001.h5" not in complete
+        assert all((out / ".build" / "done" / f"mini_train-{Path(p).stem}.json").is_file() for p in complete)
 
 
 def test_skip_bad_records_the_frame(broken_root, devkit, tmp_path) -> None:
@@ -319,6 +325,12 @@ def test_skip_bad_records_the_frame(broken_root, devkit, tmp_path) -> None:
     assert row[1:4] == [str(FRAMES_PER_SCENE - 1), "1", "1"]
     with h5py.File(out / "mini_val/shard-00000.h5") as h5:
         assert token not in list(h5["frame_id"].asstr()[:])
+
+
+def test_splits_without_frames(scene_0061, tmp_path) -> None:
+    result = build("--root", str(scene_0061), "--version", "v1.0-mini", "--out", str(tmp_path / "out"),
+                   "--splits", "mini_val")
+    assert_fails_naming(result, "--splits mini_val: no frames", tmp_path / "out")
 
 
 # ---- the genuine frame ----------------------------------------------------------------------------

@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import math
+from unittest import mock
 
 import torch
 import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import onebev_model.ss2d
+
 from onebev_model.config import ModelConfig
 from onebev_model.loss import focal_loss
 from onebev_model.normalization import InputNormalization
 from onebev_model.patch import PatchMerging
 from onebev_model.position import sine_position_encoding
+from onebev_model.scan.reference import selective_scan_reference
 from onebev_model.ss2d import SS2D, cross_merge, cross_scan
 from onebev_model.view_transform import MVTSampling, SampleEmbed
 from onebev_model.vss import DropPath
@@ -27,7 +31,7 @@ sizes = st.integers(min_value=1, max_value=7)
 def test_cross_merge_of_cross_scan_is_four_times_the_input(height, width, seed):
     x = torch.randn(2, 3, height, width, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
     merged = cross_merge(cross_scan(x), height, width)
-    torch.testing.assert_close(merged, 4 * x.flatten(2))
+    torch.testing.assert_close(merged, 4 * x.permute(0, 2, 3, 1))  # merged comes back channel-last
 
 
 @settings(max_examples=30, deadline=None)
@@ -37,7 +41,7 @@ def test_cross_merge_is_the_adjoint_of_cross_scan(height, width, seed):
     x = torch.randn(1, 2, height, width, generator=gen, dtype=torch.float64)
     y = torch.randn(1, 4, 2, height * width, generator=gen, dtype=torch.float64)
     lhs = (cross_scan(x) * y).sum()
-    rhs = (x.flatten(2) * cross_merge(y, height, width)).sum()
+    rhs = (x.permute(0, 2, 3, 1) * cross_merge(y, height, width)).sum()
     torch.testing.assert_close(lhs, rhs)
 
 
@@ -50,7 +54,7 @@ def test_cross_scan_orders():
     assert xs[3].tolist() == [5, 2, 4, 1, 3, 0]
 
 
-def _single_direction_ss2d(direction: int, height: int, width: int) -> SS2D:
+def _single_direction_ss2d(direction: int) -> SS2D:
     """An SS2D (1x1 'depthwise conv', no skip term) in which only scan ``direction`` contributes."""
     torch.manual_seed(direction)
     block = SS2D(dim=4, inner=4, rank=2, d_state=3, d_conv=1).double()
@@ -68,7 +72,7 @@ def test_each_direction_is_causal_in_its_own_order():
     row_major = torch.arange(height * width).view(height, width)
     orders = [row_major, row_major.T.reshape(-1).argsort().view(height, width)]  # position of each cell in k0/k1
     for direction in range(4):
-        block = _single_direction_ss2d(direction, height, width)
+        block = _single_direction_ss2d(direction)
         x = torch.randn(1, height, width, 4, dtype=torch.float64)
         poked = x.clone()
         poked[0, 1, 2] += 1.0
@@ -78,6 +82,54 @@ def test_each_direction_is_causal_in_its_own_order():
         after = order >= t0 if direction < 2 else order <= t0  # k2/k3 run the same orders backwards
         assert changed.any()
         assert not (changed & ~after).any(), f"direction {direction} reads a token out of its scan order"
+
+
+def test_ss2d_matches_the_spec_direction_by_direction():
+    """Spec 2.2 written out per direction with explicit token orders and the sequential reference scan."""
+    torch.manual_seed(0)
+    height, width, dim, inner, rank, n_state = 3, 4, 4, 6, 2, 3
+    block = SS2D(dim, inner, rank, n_state, d_conv=3).double()
+    with torch.no_grad():
+        for parameter in block.parameters():  # away from the init, so that swapped roles would show
+            parameter.add_(0.3 * torch.randn_like(parameter))
+    x = torch.randn(2, height, width, dim, dtype=torch.float64)
+    branch, gate = block.in_proj(x).split(inner, dim=-1)
+    tokens = F.silu(block.conv2d(branch.permute(0, 3, 1, 2))).flatten(2)  # (B, inner, L) row-major
+    row_major = torch.arange(height * width)
+    col_major = row_major.view(height, width).T.reshape(-1)
+    merged = torch.zeros_like(tokens)
+    for k, order in enumerate([row_major, col_major, row_major.flip(0), col_major.flip(0)]):
+        u = tokens[:, :, order]
+        projected = torch.einsum("cd,bdl->bcl", block.x_proj_weight[k], u)
+        dt_low, b_in, c_out = projected.split([rank, n_state, n_state], dim=1)
+        dt = torch.einsum("dr,brl->bdl", block.dt_projs_weight[k], dt_low)
+        channels = slice(k * inner, (k + 1) * inner)
+        merged[:, :, order] += selective_scan_reference(
+            u, dt, -torch.exp(block.A_logs[channels]), b_in, c_out, D=block.Ds[channels],
+            delta_bias=block.dt_projs_bias[k], delta_softplus=True)
+    y = merged.view(2, inner, height, width).permute(0, 2, 3, 1)
+    expected = block.out_proj(block.out_norm(y) * F.silu(gate))
+    torch.testing.assert_close(block(x), expected)
+
+
+def test_scan_and_sampling_locations_stay_fp32_under_bf16_autocast():
+    block = SS2D(dim=8, inner=8, rank=1, d_state=4, d_conv=3)
+    seen = []
+    real_scan = onebev_model.ss2d.selective_scan_fn
+
+    def recording_scan(u, delta, A, B, C, **kwargs):
+        seen.extend(t.dtype for t in (u, delta, A, B, C))
+        return real_scan(u, delta, A, B, C, **kwargs)
+
+    x = torch.randn(1, 4, 5, 8)
+    expected = block(x)
+    with mock.patch.object(onebev_model.ss2d, "selective_scan_fn", recording_scan), \
+            torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = block(x)
+        _, grid = MVTSampling(8, 2)(torch.randn(1, 3, 8), torch.randn(1, 8, 4, 6), torch.randn(3, 8))
+    assert set(seen) == {torch.float32}
+    assert grid.dtype == torch.float32
+    torch.testing.assert_close(mixed.float(), expected, atol=0.05, rtol=0.05)
 
 
 def test_ss2d_keeps_channel_last_shape_and_trains_every_parameter():
@@ -119,21 +171,24 @@ def test_sine_encoding_formula_and_channel_order():
     assert torch.equal(pos[:, 0, :half], pos[:, 3, :half])  # y half constant along a row
 
 
-def _ramp_sampling(offset_px: tuple[float, float], ref: tuple[float, float]) -> tuple[MVTSampling, torch.Tensor]:
-    """A sampling with identity value projection, constant reference point and offset, over a ramp map."""
-    p, dim = 2, 4
+HEIGHT, WIDTH = 6, 10
+
+
+def _ramp_sampling(offsets_px: torch.Tensor, refs: torch.Tensor) -> tuple[MVTSampling, torch.Tensor]:
+    """Sampling with identity value projection, query-independent refs (P, 2) and offsets (P, P, 2) in
+    pixels, over a map whose channels are the x pixel, the y pixel, x + y and 1."""
+    p, dim = refs.shape[0], 4
     sampling = MVTSampling(dim, p)
     with torch.no_grad():
         sampling.value_proj.weight.copy_(torch.eye(dim))
         sampling.value_proj.bias.zero_()
         sampling.sampling_points.weight.zero_()
-        sampling.sampling_points.bias.copy_(torch.logit(torch.tensor(ref)).repeat(p))
+        sampling.sampling_points.bias.copy_(torch.logit(refs).flatten())
         sampling.sampling_offsets.weight.zero_()
-        sampling.sampling_offsets.bias.copy_(torch.tensor(offset_px).repeat(p * p))
-    height, width = 6, 10
-    xs = torch.arange(width, dtype=torch.float32).expand(height, width)
-    ys = torch.arange(height, dtype=torch.float32)[:, None].expand(height, width)
-    value = torch.stack([xs, ys, xs + ys, torch.ones_like(xs)])[None]  # channels: x px, y px, x + y, 1
+        sampling.sampling_offsets.bias.copy_(offsets_px.flatten())
+    xs = torch.arange(WIDTH, dtype=torch.float32).expand(HEIGHT, WIDTH)
+    ys = torch.arange(HEIGHT, dtype=torch.float32)[:, None].expand(HEIGHT, WIDTH)
+    value = torch.stack([xs, ys, xs + ys, torch.ones_like(xs)])[None]
     return sampling, value
 
 
@@ -143,17 +198,21 @@ def _sample(sampling: MVTSampling, value: torch.Tensor, queries: int) -> torch.T
     return F.grid_sample(projected, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
-def test_sampling_locations_are_reference_plus_pixel_offsets():
-    ref = (0.45, 0.5)  # pixel centres (align_corners=False): x = 0.45*10 - 0.5 = 4.0, y = 0.5*6 - 0.5 = 2.5
-    sampling, value = _ramp_sampling(offset_px=(1.5, -1.0), ref=ref)
-    samples = _sample(sampling, value, queries=3)
-    assert samples.shape == (1, 4, 3, 4)
-    torch.testing.assert_close(samples[0, 0], torch.full((3, 4), 5.5))  # x: 4.0 + 1.5 px
-    torch.testing.assert_close(samples[0, 1], torch.full((3, 4), 1.5))  # y: 2.5 - 1.0 px
+def test_sample_i_j_is_reference_point_j_moved_by_offset_i_j_in_pixels():
+    p = 3
+    refs = torch.tensor([[0.3, 0.5], [0.45, 0.4], [0.6, 0.55]])  # (x, y) fractions of width / height
+    offsets = torch.arange(p * p * 2, dtype=torch.float32).view(p, p, 2) * 0.1 - 0.8
+    sampling, value = _ramp_sampling(offsets, refs)
+    samples = _sample(sampling, value, queries=2)[0]  # (C, Q, P*P)
+    # Pixel centres (align_corners=False): pixel = fraction * size - 0.5.
+    expected_x = (refs[None, :, 0] * WIDTH - 0.5 + offsets[..., 0]).flatten()  # index i*P + j
+    expected_y = (refs[None, :, 1] * HEIGHT - 0.5 + offsets[..., 1]).flatten()
+    torch.testing.assert_close(samples[0], expected_x.expand(2, -1), atol=1e-4, rtol=0)
+    torch.testing.assert_close(samples[1], expected_y.expand(2, -1), atol=1e-4, rtol=0)
 
 
 def test_sampling_outside_the_map_reads_zeros():
-    sampling, value = _ramp_sampling(offset_px=(-50.0, 0.0), ref=(0.5, 0.5))
+    sampling, value = _ramp_sampling(torch.full((2, 2, 2), -50.0), torch.full((2, 2), 0.5))
     assert _sample(sampling, value, queries=2).abs().max() == 0
 
 

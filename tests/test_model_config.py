@@ -11,7 +11,7 @@ import torch
 
 import onebev_model.ss2d
 from onebev_model import ModelConfig, OneBEV, build_model, list_presets
-from onebev_model.summary import count_parameters, format_table, parameter_table
+from onebev_model.summary import count_parameters, format_table, main, parameter_table
 
 # Spec section 3, counted on the authors' architecture.
 NUSCENES_SPLIT = {"backbone": 22_125_792, "neck": 443_264, "view_transform": 7_534_832, "head": 925_798}
@@ -66,6 +66,12 @@ def test_summary_table_subcomponents_add_up():
             assert count == NUSCENES_SPLIT[name]
     assert {name: sum(parts) for name, parts in groups.items()} == NUSCENES_SPLIT
     assert "31,029,686" in format_table(rows)
+
+
+def test_summary_command_prints_the_table(capsys):
+    main(["onebev-deepaccident"])
+    out = capsys.readouterr().out
+    assert "view_transform" in out and out.rstrip().endswith("31,030,225")
 
 
 @pytest.mark.parametrize("name", ["onebev-nuscenes", "onebev-tiny"])

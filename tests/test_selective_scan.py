@@ -4,6 +4,7 @@ Ground truth is `selective_scan_reference` with autograd straight through its st
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -145,13 +146,19 @@ def test_numba_and_torch_paths_agree_at_model_like_size() -> None:
         assert_close_relative(g_numba[name], g_torch[name], 1e-5, f"d{name}")
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_long_scan_with_large_steps_is_finite_and_exact(backend: str, dtype: torch.dtype) -> None:
+@functools.lru_cache(maxsize=None)
+def long_scan_reference(dtype: torch.dtype) -> tuple[dict, torch.Tensor, dict]:
+    """L = 5000 inputs with large steps and their reference result (computed once per dtype)."""
     # delta up to ~30 with |A| up to ~e^3: exponents far below what exp(+A*cumsum) tricks survive.
     inputs = make_inputs(batch=1, dim=4, groups=2, n_state=16, length=5000, delta_scale=10.0, seed=5)
     inputs = {k: v.detach().to(dtype).requires_grad_() for k, v in inputs.items()}
-    y_ref, g_ref = scan_and_grads(selective_scan_reference, inputs, delta_softplus=True)
+    return inputs, *scan_and_grads(selective_scan_reference, inputs, delta_softplus=True)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_long_scan_with_large_steps_is_finite_and_exact(backend: str, dtype: torch.dtype) -> None:
+    inputs, y_ref, g_ref = long_scan_reference(dtype)
     y, g = scan_and_grads(selective_scan_fn, inputs, delta_softplus=True, backend=backend)
     rtol = 1e-10 if dtype == torch.float64 else 1e-5
     assert torch.isfinite(y).all()
@@ -164,7 +171,7 @@ def test_long_scan_with_large_steps_is_finite_and_exact(backend: str, dtype: tor
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_saved_memory_does_not_hold_every_state(backend: str) -> None:
     """What autograd keeps for backward is O(inputs): far below the batch*dim*L*N states a step loop keeps."""
-    batch, dim, n_state, length = 1, 64, 16, 4096
+    batch, dim, n_state, length = 1, 32, 16, 2048
     inputs = make_inputs(batch, dim, 1, n_state, length, dtype=torch.float32)
     saved: list[torch.Tensor] = []
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import matplotlib.style
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -106,12 +107,14 @@ def read_rgb(path: Path) -> np.ndarray:
     return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
 
 
-def test_frame_figure_shows_the_map_forward_up(tmp_path):
+@pytest.mark.parametrize("global_style", ["default", "seaborn-v0_8-whitegrid"])  # the devkit's import sets the latter
+def test_frame_figure_shows_the_map_forward_up(tmp_path, global_style):
     pano = np.zeros((60, 960, 3), np.uint8)
     pano[:] = (40, 200, 30)  # BGR
     out = tmp_path / "frame.png"
-    frame_figure(pano, corner_label(), "nuscenes-360", NUSCENES_CLASSES, out, title="t",
-                 range_m=(-50, 50, -50, 50))
+    with matplotlib.style.context(global_style):
+        frame_figure(pano, corner_label(), "nuscenes-360", NUSCENES_CLASSES, out, title="t",
+                     range_m=(-50, 50, -50, 50))
     image = read_rgb(out)
     assert image.shape[1::-1] == frame_figure_size_px(with_pano=True)
     colours = palette("nuscenes-360")

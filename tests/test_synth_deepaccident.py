@@ -16,7 +16,9 @@ from shapely.geometry import Point
 
 from cli.synth import main as synth_cli
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CAMERAS
+from stitcher.palette import palette
 from stitcher.synth import make_deepaccident, make_world
+from stitcher.synth.contact_sheet import MARKER_RADIUS, SURROUND_ORDER, deepaccident_contact_sheet
 from stitcher.synth.deepaccident import SPEED_MPS, WORLD_LOCATION
 from stitcher.synth.raster import ASPHALT, GROUND_COLOURS, WALKWAY
 
@@ -148,6 +150,26 @@ def test_labels_have_ego_velocity_then_vehicle_rows(root):
             assert all(math.isfinite(float(v)) for v in fields[1:10]) and int(fields[10]) > 0
 
 
+def test_contact_sheet_shows_the_first_frames_cameras_and_bev_tags(root):
+    sheet, layout = deepaccident_contact_sheet(root, tile_width=SIZE[0] // 2)
+    scenario_type, scenario, frame = _frames(root)[0]
+    agent = root / scenario_type / "ego_vehicle"
+    assert [DEEPACCIDENT_CAMERAS[i] for i in SURROUND_ORDER] == [
+        "Camera_FrontLeft", "Camera_Front", "Camera_FrontRight", "Camera_BackLeft", "Camera_Back", "Camera_BackRight"]
+    for slot, index in enumerate(SURROUND_ORDER):
+        jpeg = cv2.imread(str(agent / DEEPACCIDENT_CAMERAS[index] / scenario / f"{frame}.jpg"))
+        top, left, h, w = layout.tile_box(slot)
+        np.testing.assert_array_equal(sheet[top:top + h, left:left + w],
+                                      cv2.resize(jpeg, (w, h), interpolation=cv2.INTER_AREA))
+    tags = np.load(agent / "BEV_instance_camera" / scenario / f"{frame}.npz")["data"][..., 2]
+    top, left, side, _ = layout.map_box
+    expected = palette("deepaccident")[cv2.resize(tags, (side, side), interpolation=cv2.INTER_NEAREST)][..., ::-1]
+    rows, cols = np.indices((side, side))
+    off_marker = np.maximum(abs(rows - side // 2), abs(cols - side // 2)) > MARKER_RADIUS + 2
+    np.testing.assert_array_equal(sheet[top:top + side, left:left + side][off_marker], expected[off_marker])
+    assert sheet.shape[:2] == layout.size(len(np.unique(tags)))
+
+
 def test_same_seed_gives_byte_identical_files(tmp_path):
     options = dict(scenarios_per_split={"train": 1}, frames_per_scenario=1, image_size=(64, 36), bev_size=100)
     for name in "ab":
@@ -161,8 +183,9 @@ def test_cli_writes_a_tree_and_rejects_bad_options(tmp_path):
     out = tmp_path / "da"
     result = CliRunner().invoke(synth_cli, ["deepaccident", "--out", str(out), "--train", "1", "--val", "0",
                                             "--test", "1", "--frames-per-scenario", "1", "--image-size", "64x36",
-                                            "--bev-size", "100"])
+                                            "--bev-size", "100", "--preview", str(tmp_path / "sheet.png")])
     assert result.exit_code == 0, result.output
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "sheet.png")), deepaccident_contact_sheet(out)[0])
     assert len((out / "test.txt").read_text().splitlines()) == 1 and (out / "val.txt").read_text() == ""
     bad = CliRunner().invoke(synth_cli, ["deepaccident", "--out", str(out), "--bev-size", "3"])
     assert bad.exit_code != 0 and "--bev-size" in bad.output

@@ -16,13 +16,19 @@ from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
 from nuscenes.utils import splits
 from pyquaternion import Quaternion
+import shapely
 from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
+from shapely.ops import unary_union
 
 from cli.synth import main as synth_cli
 from stitcher.camera import Camera
+from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASSES
+from stitcher.palette import palette
 from stitcher.synth import make_nuscenes
+from stitcher.synth.contact_sheet import MARKER_RADIUS, SURROUND_ORDER, nuscenes_contact_sheet, write_contact_sheet
 from stitcher.synth.raster import ASPHALT, GRASS, GROUND_COLOURS
 from stitcher.synth.render import Scene, camera_rays, cast_rays
+from stitcher.synth.nuscenes import scene_names
 from stitcher.synth.world import Box, Pose, World, make_world
 
 SEED = 3
@@ -189,6 +195,56 @@ def test_a_camera_pixel_whose_ray_hits_the_road_shows_road_colour(root, nusc):
     assert min(checked.values()) > 20, checked
 
 
+def test_contact_sheet_tiles_are_the_first_frames_jpegs_in_surround_order(root, nusc, tmp_path):
+    assert [NUSCENES_CAMERAS[i] for i in SURROUND_ORDER] == [
+        "CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"]
+    sheet, layout = nuscenes_contact_sheet(root, "v1.0-mini", tile_width=SIZE[0] // 2)
+    write_contact_sheet(tmp_path / "sheet.png", sheet)
+    image = cv2.imread(str(tmp_path / "sheet.png"))
+    assert (layout.tile_width, layout.tile_height) == (SIZE[0] // 2, SIZE[1] // 2)
+    assert image.shape == (*layout.size(len(NUSCENES_CLASSES)), 3)
+    sample = nusc.get("sample", nusc.scene[0]["first_sample_token"])
+    for slot, index in enumerate(SURROUND_ORDER):
+        jpeg = cv2.imread(nusc.get_sample_data_path(sample["data"][NUSCENES_CAMERAS[index]]))
+        small = cv2.resize(jpeg, (layout.tile_width, layout.tile_height), interpolation=cv2.INTER_AREA)
+        top, left, h, w = layout.tile_box(slot)
+        np.testing.assert_array_equal(image[top:top + h, left:left + w], small)
+
+
+def test_contact_sheet_map_shows_the_world_around_the_lidar_forward_up(root, nusc):
+    sheet, layout = nuscenes_contact_sheet(root, "v1.0-mini", tile_width=SIZE[0])
+    top, left, side, _ = layout.map_box
+    panel = sheet[top:top + side, left:left + side].astype(int)
+    sample = nusc.get("sample", nusc.scene[0]["first_sample_token"])
+    world = make_world(nusc.get("log", nusc.scene[0]["log_token"])["location"], SEED)
+    lidar = _lidar_global(nusc, sample)
+    # Panel pixel centres in global metres: rows run backwards, columns to the right. The patch turns
+    # with the yaw of the lidar x axis (the vehicle's right); forward is that axis turned left by 90 degrees.
+    rows, cols = np.mgrid[0:side:2, 0:side:2]
+    forward, right = PATCH_M / 2 - (rows + 0.5) * PATCH_M / side, (cols + 0.5) * PATCH_M / side - PATCH_M / 2
+    right_axis = lidar[:2, 0] / np.linalg.norm(lidar[:2, 0])
+    forward_axis = np.array([-right_axis[1], right_axis[0]])
+    xy = lidar[:2, 3] + forward[..., None] * forward_axis + right[..., None] * right_axis
+    areas = unary_union([world.union(layer) for layer in ("ped_crossing", "stop_line", "carpark_area", "walkway")])
+    # Lines are drawn 1 m thick from vertices truncated to the 0.5 m cells: keep 2 m clear of them.
+    lines = unary_union([world.union("road_divider"), world.union("lane_divider")]).buffer(2.0)
+    markings = unary_union([areas, lines])
+    expected = {  # only cells 1 m clear of any class edge (the mask has 0.5 m cells)
+        "walkway": world.union("walkway").buffer(-1.0),
+        "drivable_area": world.union("drivable_area").buffer(-1.0).difference(areas.buffer(1.0)).difference(lines),
+        "carpark_area": world.union("carpark_area").buffer(-1.0),
+    }
+    off_marker = np.maximum(abs(rows - side // 2), abs(cols - side // 2)) > MARKER_RADIUS + 2
+    bgr = palette("nuscenes-360")[:, ::-1]
+    for name, region in expected.items():
+        inside = shapely.contains_xy(region, xy[..., 0], xy[..., 1]) & off_marker
+        assert inside.sum() > 50, name
+        assert np.all(panel[rows[inside], cols[inside]] == bgr[NUSCENES_CLASSES.index(name)]), name
+    nothing = ~shapely.contains_xy(unary_union([markings, world.union("drivable_area")]).buffer(1.0), xy[..., 0],
+                                   xy[..., 1])
+    assert nothing.sum() > 50 and np.all(panel[rows[nothing], cols[nothing]] == 255)
+
+
 def _tree_digest(folder: Path) -> dict[str, str]:
     return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(folder.rglob("*")) if p.is_file()}
@@ -237,8 +293,10 @@ def test_ray_aimed_at_a_box_hits_its_surface_first(x, y, z, yaw, length, width, 
 def test_cli_writes_the_tree_and_the_ideal_panorama(tmp_path):
     out, pano = tmp_path / "root", tmp_path / "pano"
     result = CliRunner().invoke(synth_cli, ["nuscenes", "--out", str(out), "--scenes", "1", "--frames-per-scene", "1",
-                                            "--image-size", "64x36", "--gt-pano", str(pano)])
+                                            "--image-size", "64x36", "--gt-pano", str(pano),
+                                            "--preview", str(tmp_path / "sheet.png")])
     assert result.exit_code == 0, result.output
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "sheet.png")), nuscenes_contact_sheet(out, "v1.0-mini")[0])
     tables = sorted(p.stem for p in (out / "v1.0-mini").glob("*.json"))
     assert len(tables) == 13
     (sample,) = NuScenes("v1.0-mini", str(out), verbose=False).sample
@@ -254,6 +312,7 @@ def test_cli_writes_the_tree_and_the_ideal_panorama(tmp_path):
     (["--image-size", "0x5"], "--image-size"),
     (["--image-size", "big"], "--image-size"),
     (["--scenes", "11"], "--scenes 11"),
+    (["--preview", "sheet.jpg"], "--preview"),
 ])
 def test_cli_rejects_bad_options_with_a_clear_message(tmp_path, args, needle):
     result = CliRunner().invoke(synth_cli, ["nuscenes", "--out", str(tmp_path / "x"), *args])

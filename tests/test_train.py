@@ -42,7 +42,7 @@ def checkpoint(run: Path, name: str = "last.pt") -> dict:
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory) -> Path:
-    return write_toy_shards(tmp_path_factory.mktemp("toy"), {"train": 4, "val": 2})
+    return write_toy_shards(tmp_path_factory.mktemp("toy"), {"mini_train": 4, "mini_val": 2})
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +154,8 @@ def test_asking_for_a_missing_gpu_is_an_error(toy, tmp_path):
 def test_eval_command_reproduces_the_training_evaluation(toy, trained, tmp_path):
     report = tmp_path / "scores.json"
     result = CliRunner().invoke(eval_main, ["--data", str(toy), "--checkpoint", str(trained / "last.pt"),
-                                            "--json", str(report), "--device", "cpu"])
+                                            "--split", "mini_val", "--baseline", "--json", str(report),
+                                            "--device", "cpu"])
     assert result.exit_code == 0, result.output
     scores = json.loads(report.read_text())
     logged = json.loads((trained / "metrics.jsonl").read_text().splitlines()[-1])
@@ -168,13 +169,13 @@ def test_eval_command_reproduces_the_training_evaluation(toy, trained, tmp_path)
 def test_predict_command_draws_prediction_and_truth(toy, trained, tmp_path):
     picture = tmp_path / "bev.png"
     result = CliRunner().invoke(predict_main, ["--checkpoint", str(trained / "best.pt"), "--data", str(toy),
-                                               "--split", "val", "--index", "1", "--out", str(picture),
+                                               "--split", "mini_val", "--index", "1", "--out", str(picture),
                                                "--device", "cpu"])
     assert result.exit_code == 0, result.output
     height, width = cv2.imread(str(picture)).shape[:2]
     assert (width, height) == prediction_figure_size_px(with_pano=True, with_gt=True)
     outside = CliRunner().invoke(predict_main, ["--checkpoint", str(trained / "best.pt"), "--data", str(toy),
-                                                "--index", "2", "--out", str(picture)])
+                                                "--split", "mini_val", "--index", "2", "--out", str(picture)])
     assert outside.exit_code != 0 and "--index" in outside.output
 
 

@@ -153,11 +153,11 @@ def _state_major(x: Tensor) -> np.ndarray:
 
 def forward(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, chunk: int) -> tuple[Tensor, Tensor]:
     """Core scan y (batch, dim, L) and chunk-entry states h_entry (batch, dim, n_chunks, N)."""
-    n_batch, dim, length = u.shape
-    n_chunks = max(1, math.ceil(length / chunk))
-    y = np.empty((n_batch, dim, length), dtype=_numpy(u).dtype)
-    h_entry = np.zeros((n_batch, dim, n_chunks, A.shape[1]), dtype=y.dtype)
-    _forward_kernel(_numpy(u), _numpy(delta), _numpy(A), _state_major(B), _state_major(C), chunk, y, h_entry)
+    u_np = _numpy(u)
+    n_batch, dim, length = u_np.shape
+    y = np.empty_like(u_np)
+    h_entry = np.empty((n_batch, dim, math.ceil(length / chunk), A.shape[1]), dtype=u_np.dtype)
+    _forward_kernel(u_np, _numpy(delta), _numpy(A), _state_major(B), _state_major(C), chunk, y, h_entry)
     return torch.from_numpy(y), torch.from_numpy(h_entry)
 
 
@@ -165,25 +165,25 @@ def backward(
     gy: Tensor, u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, h_entry: Tensor, chunk: int
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Gradients (du, ddelta, dA, dB, dC) of the core scan given dL/dy = gy (batch, dim, L)."""
-    n_batch, dim, length = u.shape
+    u_np = _numpy(u)
+    n_batch, dim, length = u_np.shape
     groups, n_state = B.shape[1], A.shape[1]
     # Channels of one group share B and C, so their dB/dC contributions would race: split each group
     # into a few parts, each with its own partial sum, enough to keep every thread busy.
     n_parts = min(dim // groups, max(1, -(-2 * numba.get_num_threads() // (n_batch * groups))))
-    dtype = _numpy(u).dtype
-    du = np.empty((n_batch, dim, length), dtype=dtype)
-    ddelta = np.empty_like(du)
+    du = np.empty_like(u_np)
+    ddelta = np.empty_like(u_np)
     dA = np.empty((n_batch, dim, n_state), dtype=np.float64)
-    dB = np.zeros((n_parts, n_batch, groups, length, n_state), dtype=dtype)
+    dB = np.zeros((n_parts, n_batch, groups, length, n_state), dtype=u_np.dtype)
     dC = np.zeros_like(dB)
     _backward_kernel(
-        _numpy(gy), _numpy(u), _numpy(delta), _numpy(A), _state_major(B), _state_major(C), chunk,
+        _numpy(gy), u_np, _numpy(delta), _numpy(A), _state_major(B), _state_major(C), chunk,
         _numpy(h_entry), du, ddelta, dA, dB, dC,
     )
     return (
         torch.from_numpy(du),
         torch.from_numpy(ddelta),
-        torch.from_numpy(dA.sum(0).astype(dtype)),
+        torch.from_numpy(dA.sum(0).astype(u_np.dtype)),
         _sum_parts_to_groups(dB),
         _sum_parts_to_groups(dC),
     )

@@ -39,9 +39,10 @@ def selective_scan_reference(
     C_ = C_.repeat_interleave(per_group, dim=1)
     h = u_.new_zeros(u.shape[0], u.shape[1], A.shape[1])
     ys = []
-    for t in range(u.shape[2]):
-        h = torch.exp(delta_[:, :, t, None] * A_) * h + (delta_[:, :, t] * u_[:, :, t])[:, :, None] * B_[..., t]
-        ys.append((h * C_[..., t]).sum(-1))
+    # unbind, not indexing per step: the backward of L index ops would cost O(L^2).
+    for delta_t, u_t, B_t, C_t in zip(delta_.unbind(-1), u_.unbind(-1), B_.unbind(-1), C_.unbind(-1)):
+        h = torch.exp(delta_t[:, :, None] * A_) * h + (delta_t * u_t)[:, :, None] * B_t
+        ys.append((h * C_t).sum(-1))
     y = torch.stack(ys, dim=-1)
     if D is not None:
         y = y + D.to(dtype)[:, None] * u_

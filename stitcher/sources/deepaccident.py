@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import re
 import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -83,7 +84,7 @@ def read_bev_image(path: str | os.PathLike) -> np.ndarray:
             data = archive["data"]
     except FileNotFoundError:
         raise DataError(f"{path}: missing BEV image") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
         raise DataError(f"{path}: not a readable npz ({type(error).__name__}: {error})") from None
     if data.dtype != np.uint8 or data.ndim != 3 or data.shape[0] != data.shape[1] or data.shape[2] not in (3, 4) \
             or data.shape[0] < 2:
@@ -118,7 +119,7 @@ class DeepAccidentSource(DataSource):
 
     def __init__(self, root: str | os.PathLike, *, rig: str = "paper"):
         if rig not in RIG_CONVENTIONS:
-            raise DataError(f"--rig {rig}: choose from {', '.join(RIG_CONVENTIONS)}")
+            raise DataError(f"rig {rig!r}: choose from {', '.join(RIG_CONVENTIONS)} (the build passes --geometry)")
         self.root = Path(root).absolute()
         self.rig = rig
         if not self.root.is_dir():

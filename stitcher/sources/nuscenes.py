@@ -11,8 +11,9 @@ from __future__ import annotations
 import json
 import os
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from importlib import metadata
+from itertools import islice
 from pathlib import Path
 from typing import Any
 
@@ -152,28 +153,28 @@ class NuScenesSource(DataSource):
             if split not in self.default_splits():
                 raise DataError(f"--splits {split}: not a split of {self.version} "
                                 f"(choose from {', '.join(self.default_splits())})")
-        scenes_by_name = {scene["name"]: scene for scene in self._nusc.scene}
         samples_by_scene: dict[str, list[dict]] = defaultdict(list)
         for sample in self._nusc.sample:
             samples_by_scene[sample["scene_token"]].append(sample)
         rigs = _RigPool()
-        plan: dict[str, list[FrameRef]] = {}
+        plan = {}
         for split in splits:
-            frames: list[FrameRef] = []
-            for name in scene_names[split]:
-                scene = scenes_by_name.get(name)
-                if scene is None:
-                    continue  # a root may hold part of a split (mini, a partial download)
-                location = self._nusc.get("log", scene["log_token"])["location"]
-                for sample in sorted(samples_by_scene[scene["token"]], key=lambda s: s["timestamp"]):
-                    frames.append(self._frame(split, name, location, sample, rigs))
-                    if limit is not None and len(frames) >= limit:
-                        break
-                if limit is not None and len(frames) >= limit:
-                    break
-            plan[split] = frames
+            key_frames = islice(self._key_frames(scene_names[split], samples_by_scene), limit)
+            plan[split] = [self._frame(split, scene, location, sample, rigs) for scene, location, sample in key_frames]
         self._check_maps({frame.label_key[0] for frames in plan.values() for frame in frames})
         return plan
+
+    def _key_frames(self, names: Sequence[str], samples_by_scene: Mapping[str, list[dict]]
+                    ) -> Iterator[tuple[str, str, dict]]:
+        """(scene name, map location, sample) of the named scenes present here, samples in time order."""
+        scenes_by_name = {scene["name"]: scene for scene in self._nusc.scene}
+        for name in names:
+            scene = scenes_by_name.get(name)
+            if scene is None:
+                continue  # a root may hold part of a split (mini, a partial download)
+            location = self._nusc.get("log", scene["log_token"])["location"]
+            for sample in sorted(samples_by_scene[scene["token"]], key=lambda s: s["timestamp"]):
+                yield name, location, sample
 
     def _frame(self, split: str, scene: str, location: str, sample: dict, rigs: _RigPool) -> FrameRef:
         """One key frame's FrameRef, its rig taken from ``rigs``."""

@@ -1,0 +1,229 @@
+"""Contact sheet of a data root's first key frame: the six cameras as a surround view beside its BEV map.
+
+Layout (BGR, pixels): a title band; two rows of three camera tiles, each under a caption band -- front
+row FRONT_LEFT, FRONT, FRONT_RIGHT, back row BACK_LEFT, BACK, BACK_RIGHT (C3 C4 C5 / C2 C1 C6) -- so the
+left cameras sit on the left as in a bird's-eye view; to their right a square map panel as tall as the two
+rows, forward up and the ego's left on the left (:func:`stitcher.palette.bev_to_screen`), the ego marked at
+its centre by a dot and an arrow pointing forward; then the class legend. Tiles are the decoded JPEGs,
+shrunk with ``cv2.INTER_AREA`` when wider than the tile width (never enlarged), so a tile shows exactly
+what the dataset holds.
+
+nuScenes map: the devkit's map mask of the 100 m patch around LIDAR_TOP for the six nuScenes-360 classes
+(:class:`stitcher.sources.nuscenes_map.MapRasterizer`, the devkit's ``get_map_mask`` made Shapely 2 proof).
+DeepAccident map: the ``BEV_instance_camera`` CARLA tag image (120 m, already forward up), CARLA colours.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pyquaternion import Quaternion
+
+from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS, NUSCENES_CLASSES
+from stitcher.errors import DataError, OneBevError
+from stitcher.palette import bev_to_screen, colorize, palette
+from stitcher.synth.files import write_image
+
+# C1..C6 indices in sheet order: front row FRONT_LEFT, FRONT, FRONT_RIGHT; back row BACK_LEFT, BACK, BACK_RIGHT.
+SURROUND_ORDER = (2, 3, 4, 1, 0, 5)
+TILE_WIDTH = 400  # px, default width of a camera tile
+CAPTION_H = 22  # px, band above each tile and panel for its name
+TITLE_H = 30  # px
+LEGEND_ROW_H = 22  # px per legend entry
+LEGEND_W = 190  # px
+MARKER_RADIUS = 12  # px: the ego marker lies within this distance of the map panel's centre
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_TEXT_BGR = (235, 235, 235)
+_BAND_BGR = (40, 40, 40)
+_MARKER_BGR = (0, 0, 230)
+_OUTLINE_BGR = (255, 255, 255)
+
+
+@dataclass(frozen=True)
+class SheetLayout:
+    """Where everything sits on the sheet: pixel boxes as (top, left, height, width)."""
+
+    tile_height: int
+    tile_width: int
+
+    @property
+    def panel_side(self) -> int:
+        """Side of the square map panel: as tall as the two camera rows with their captions."""
+        return 2 * (CAPTION_H + self.tile_height) - CAPTION_H
+
+    def tile_box(self, slot: int) -> tuple[int, int, int, int]:
+        """Box of the camera tile in sheet slot ``slot`` (0..5, ``SURROUND_ORDER``)."""
+        row, col = divmod(slot, 3)
+        return TITLE_H + CAPTION_H + row * (CAPTION_H + self.tile_height), col * self.tile_width, \
+            self.tile_height, self.tile_width
+
+    @property
+    def map_box(self) -> tuple[int, int, int, int]:
+        return TITLE_H + CAPTION_H, 3 * self.tile_width, self.panel_side, self.panel_side
+
+    def size(self, legend_entries: int) -> tuple[int, int]:
+        """(height, width) of the whole sheet."""
+        body = max(CAPTION_H + self.panel_side, CAPTION_H + legend_entries * LEGEND_ROW_H)
+        return TITLE_H + body + 4, 3 * self.tile_width + self.panel_side + LEGEND_W
+
+
+def _tile(image: np.ndarray, width: int) -> np.ndarray:
+    if image.shape[1] <= width:
+        return image
+    height = max(1, round(image.shape[0] * width / image.shape[1]))
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def _text(canvas: np.ndarray, text: str, left: int, top: int, width: int, height: int) -> None:
+    """``text`` in the band (left, top, width, height), shrunk to fit its width."""
+    scale = 0.5
+    (w, h), _ = cv2.getTextSize(text, _FONT, scale, 1)
+    if w > width - 6:
+        scale *= (width - 6) / w
+        (w, h), _ = cv2.getTextSize(text, _FONT, scale, 1)
+    cv2.putText(canvas, text, (left + 3, top + (height + h) // 2), _FONT, scale, _TEXT_BGR, 1, cv2.LINE_AA)
+
+
+def _mark_ego(panel: np.ndarray) -> None:
+    """A dot at the panel's centre with an arrow pointing forward (up), outlined so it shows on any class."""
+    centre = (panel.shape[1] // 2, panel.shape[0] // 2)
+    tip = (centre[0], centre[1] - (MARKER_RADIUS - 2))
+    for colour, thickness in ((_OUTLINE_BGR, 4), (_MARKER_BGR, 2)):
+        cv2.circle(panel, centre, 3 + thickness // 2, colour, -1, cv2.LINE_AA)
+        cv2.arrowedLine(panel, centre, tip, colour, thickness, cv2.LINE_AA, tipLength=0.45)
+
+
+def compose(images: Sequence[np.ndarray], names: Sequence[str], map_rgb: np.ndarray,
+            legend: Sequence[tuple[str, tuple[int, int, int]]], title: str, map_caption: str,
+            tile_width: int = TILE_WIDTH) -> tuple[np.ndarray, SheetLayout]:
+    """The contact sheet (module docstring) and its layout.
+
+    Args:
+        images: six BGR camera images in C1..C6 order, all the same size.
+        names: their camera names, C1..C6.
+        map_rgb: (H, W, 3) RGB map in screen orientation (forward up), ego at the centre.
+        legend: (name, RGB colour) per legend entry.
+        title: text of the title band.
+        map_caption: text above the map panel.
+        tile_width: widest camera tile, pixels.
+    """
+    tiles = [_tile(image, tile_width) for image in images]
+    layout = SheetLayout(*tiles[0].shape[:2])
+    sheet = np.full((*layout.size(len(legend)), 3), _BAND_BGR, dtype=np.uint8)
+    _text(sheet, title, 0, 0, sheet.shape[1], TITLE_H)
+    for slot, index in enumerate(SURROUND_ORDER):
+        top, left, h, w = layout.tile_box(slot)
+        sheet[top:top + h, left:left + w] = tiles[index]
+        _text(sheet, names[index], left, top - CAPTION_H, w, CAPTION_H)
+    top, left, side, _ = layout.map_box
+    panel = cv2.resize(np.ascontiguousarray(map_rgb[..., ::-1]), (side, side), interpolation=cv2.INTER_NEAREST)
+    _mark_ego(panel)
+    sheet[top:top + side, left:left + side] = panel
+    _text(sheet, map_caption, left, top - CAPTION_H, side + LEGEND_W, CAPTION_H)
+    legend_left = left + side + 8
+    for k, (name, rgb) in enumerate(legend):
+        row_top = top + k * LEGEND_ROW_H
+        swatch = tuple(int(v) for v in rgb[::-1])
+        cv2.rectangle(sheet, (legend_left, row_top + 4), (legend_left + 14, row_top + LEGEND_ROW_H - 4), swatch, -1)
+        _text(sheet, name, legend_left + 18, row_top, LEGEND_W - 26, LEGEND_ROW_H)
+    return sheet, layout
+
+
+def _read_jpeg(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DataError(f"{path}: missing or not a readable image")
+    return image
+
+
+def _load_table(folder: Path, name: str) -> dict[str, dict]:
+    path = folder / f"{name}.json"
+    try:
+        return {record["token"]: record for record in json.loads(path.read_text())}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{path}: not a readable nuScenes table ({type(exc).__name__})") from exc
+
+
+def _matrix(record: dict) -> np.ndarray:
+    """4x4 from a record's ``translation`` and [w, x, y, z] ``rotation``."""
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[:3, 3] = Quaternion(record["rotation"]).rotation_matrix, record["translation"]
+    return matrix
+
+
+def nuscenes_contact_sheet(root: str | Path, version: str, tile_width: int = TILE_WIDTH
+                           ) -> tuple[np.ndarray, SheetLayout]:
+    """The sheet of the first key frame of the first scene of a nuScenes root (BGR, and its layout).
+
+    Reads the tables as plain JSON (only six of them); the map panel is the devkit's mask of the 100 m
+    patch around LIDAR_TOP (lidar2global = ego2global @ lidar2ego).
+    """
+    from stitcher.sources.nuscenes_map import rasterizer_for  # imports the devkit: only when a sheet is drawn
+
+    root = Path(root)
+    tables = {name: _load_table(root / version, name)
+              for name in ("scene", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "log")}
+    if not tables["scene"]:
+        raise DataError(f"{root / version / 'scene.json'}: no scenes")
+    scene = next(iter(tables["scene"].values()))
+    sample_token = scene["first_sample_token"]
+    sensors, calibrations = tables["sensor"], tables["calibrated_sensor"]
+    data = {sensors[calibrations[sd["calibrated_sensor_token"]]["sensor_token"]]["channel"]: sd
+            for sd in tables["sample_data"].values() if sd["sample_token"] == sample_token and sd["is_key_frame"]}
+    missing = [ch for ch in (*NUSCENES_CAMERAS, "LIDAR_TOP") if ch not in data]
+    if missing:
+        raise DataError(f"{root / version / 'sample_data.json'}: sample {sample_token} lacks {', '.join(missing)}")
+    images = [_read_jpeg(root / data[channel]["filename"]) for channel in NUSCENES_CAMERAS]
+    lidar = data["LIDAR_TOP"]
+    lidar2global = (_matrix(tables["ego_pose"][lidar["ego_pose_token"]])
+                    @ _matrix(calibrations[lidar["calibrated_sensor_token"]]))
+    location = tables["log"][scene["log_token"]]["location"]
+    labels = rasterizer_for(root, location).labels(lidar2global)
+    colours = palette("nuscenes-360")
+    return compose(images, NUSCENES_CAMERAS, colorize(bev_to_screen(labels), "nuscenes-360"),
+                   list(zip(NUSCENES_CLASSES, map(tuple, colours))),
+                   f"{version}  {scene['name']}  {location}  sample {sample_token}",
+                   "map mask 100 m x 100 m, forward up", tile_width)
+
+
+def deepaccident_contact_sheet(root: str | Path, tile_width: int = TILE_WIDTH) -> tuple[np.ndarray, SheetLayout]:
+    """The sheet of frame 001 of the first scenario listed in a DeepAccident root's split files.
+
+    The map panel is the frame's ``BEV_instance_camera`` tag image (channel 2) in CARLA colours; the
+    legend lists the tags it contains.
+    """
+    root = Path(root)
+    listed = [line.split() for split in ("train", "val", "test") if (root / f"{split}.txt").is_file()
+              for line in (root / f"{split}.txt").read_text().splitlines() if line.strip()]
+    if not listed or len(listed[0]) != 2:
+        raise DataError(f"{root}: no '<scenario_type> <scenario>' line in train.txt, val.txt or test.txt")
+    scenario_type, scenario = listed[0]
+    agent, frame = root / scenario_type / "ego_vehicle", f"{scenario}_001"
+    images = [_read_jpeg(agent / camera / scenario / f"{frame}.jpg") for camera in DEEPACCIDENT_CAMERAS]
+    bev_path = agent / "BEV_instance_camera" / scenario / f"{frame}.npz"
+    try:
+        with np.load(bev_path) as npz:
+            tags = np.asarray(npz["data"])[..., 2]
+    except (OSError, KeyError, ValueError, IndexError) as exc:
+        raise DataError(f"{bev_path}: not a BEV_instance_camera npz with an HxWx3+ 'data' array") from exc
+    colours = palette("deepaccident")
+    present = [int(t) for t in np.unique(tags) if t < len(CARLA_TAGS)]
+    side_m = tags.shape[0] * 0.1
+    known = np.where(tags < len(colours), tags, 0)  # a tag beyond CARLA's 23 shows as unlabelled
+    return compose(images, DEEPACCIDENT_CAMERAS, colours[known],
+                   [(f"{t} {CARLA_TAGS[t]}", tuple(colours[t])) for t in present],
+                   f"DeepAccident  {scenario_type}  {frame}",
+                   f"BEV_instance_camera tags {side_m:.0f} m x {side_m:.0f} m, forward up", tile_width)
+
+
+def write_contact_sheet(path: str | Path, sheet: np.ndarray) -> None:
+    """Write a sheet as PNG (temporary name, then ``os.replace``)."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise OneBevError(f"{path}: a contact sheet is written as PNG, name it *.png")
+    write_image(path, sheet)
