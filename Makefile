@@ -4,6 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.onebev-installed
 DEMO := demo-out
+BENCH_ARGS ?=
 # Threads per process for the demo and benches (the machine has 2 cores).
 export OMP_NUM_THREADS ?= 2
 
@@ -25,9 +26,10 @@ test: setup
 demo: setup
 	bash demo.sh $(DEMO)
 
+# Every benchmark prints a table; `make bench BENCH_ARGS=--quick` for a shorter run.
 bench: setup
 	@for script in bench/bench_*.py; do \
-		echo "== $$script"; $(BIN)/python $$script --quick || exit 1; \
+		echo "== $$script"; $(BIN)/python $$script $(BENCH_ARGS) || exit 1; \
 	done
 
 clean:

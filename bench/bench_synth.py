@@ -1,24 +1,43 @@
-"""How long onebev-synth takes per frame: nuScenes at the default and at 1600x900, DeepAccident.
+"""How long onebev-synth takes: whole datasets per frame, and the ray caster per image.
 
 Run: ``.venv/bin/python bench/bench_synth.py [--quick]``. Prints one table row per case; the
-first (untimed) warm-up run loads or compiles the numba ray caster.
+first (untimed) warm-up run loads or compiles the numba ray caster. Dataset rows time
+``make_nuscenes`` / ``make_deepaccident`` end to end (world, map, rendering, encoding, tables);
+render rows time the caster alone on one prepared ``Scene``: a 1600x900 camera (the six real
+cameras in turn) and the ideal 600x9600 panorama. The machine may be shared: compare rows of
+runs made back to back, as ratios.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
-from stitcher.synth import make_deepaccident, make_nuscenes
+from stitcher.synth import Scene, make_deepaccident, make_nuscenes, make_world, render_camera, render_panorama
+from stitcher.synth.rig import nuscenes_rig
 
 
-def _timed(make, **kwargs) -> tuple[int, float]:
+def _timed_make(make, **kwargs) -> tuple[int, float]:
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
         summary = make(Path(out), **kwargs)
         return summary.get("samples", summary.get("frames")), time.perf_counter() - start
+
+
+def _timed_pano_make() -> tuple[int, float]:
+    with tempfile.TemporaryDirectory() as pano:
+        return _timed_make(make_nuscenes, scenes=1, frames_per_scene=1, gt_pano_dir=pano)
+
+
+def _timed_renders(count: int, render: Callable[[int], object]) -> tuple[int, float]:
+    start = time.perf_counter()
+    for k in range(count):
+        render(k)
+    return count, time.perf_counter() - start
 
 
 def main() -> None:
@@ -26,19 +45,32 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer frames per case")
     args = parser.parse_args()
     frames = 2 if args.quick else 8
-    _timed(make_nuscenes, scenes=1, frames_per_scene=1, image_size=(64, 36))  # warm-up
+    _timed_make(make_nuscenes, scenes=1, frames_per_scene=1, image_size=(64, 36))  # warm-up
+    world = make_world("singapore-onenorth", 0)
+    scene, rig = Scene(world), nuscenes_rig((1600, 900))
+    front = rig[3].rotation[:, 2]
+    front_yaw = math.atan2(front[1], front[0])
+
+    def camera(k: int) -> object:
+        return render_camera(scene, rig[k % 6], world.pose_at(100.0 + 20.0 * (k // 6)))
+
+    def panorama(k: int) -> object:
+        return render_panorama(scene, rig.mean_translation, front_yaw, world.pose_at(100.0 + 20.0 * k))
+
     cases = [
-        ("nuscenes 400x225", make_nuscenes, dict(scenes=2, frames_per_scene=frames // 2 or 1)),
-        ("nuscenes 1600x900", make_nuscenes, dict(scenes=1, frames_per_scene=2, image_size=(1600, 900))),
-        ("nuscenes 400x225 + gt pano", make_nuscenes, dict(scenes=1, frames_per_scene=1)),
-        ("deepaccident 1600x900", make_deepaccident,
-         dict(scenarios_per_split={"train": 1}, frames_per_scenario=1 if args.quick else 3)),
+        ("nuscenes 400x225", lambda: _timed_make(make_nuscenes, scenes=2, frames_per_scene=frames // 2 or 1)),
+        ("nuscenes 1600x900", lambda: _timed_make(make_nuscenes, scenes=1, frames_per_scene=2,
+                                                  image_size=(1600, 900))),
+        ("nuscenes 400x225 + gt pano", _timed_pano_make),
+        ("deepaccident 1600x900", lambda: _timed_make(make_deepaccident, scenarios_per_split={"train": 1},
+                                                      frames_per_scenario=1 if args.quick else 3)),
+        ("render camera 1600x900", lambda: _timed_renders(6 if args.quick else 12, camera)),
+        ("render panorama 600x9600", lambda: _timed_renders(1 if args.quick else 3, panorama)),
     ]
-    print(f"{'case':<30} {'frames':>6} {'seconds':>8} {'frames/s':>9}")
-    for name, make, kwargs in cases:
-        with tempfile.TemporaryDirectory() as pano:
-            count, seconds = _timed(make, **kwargs, **({"gt_pano_dir": pano} if "gt pano" in name else {}))
-        print(f"{name:<30} {count:>6} {seconds:>8.2f} {count / seconds:>9.2f}")
+    print(f"{'case':<30} {'items':>6} {'seconds':>8} {'items/s':>9}  (items: frames or images)")
+    for name, run in cases:
+        count, seconds = run()
+        print(f"{name:<30} {count:>6} {seconds:>8.2f} {count / seconds:>9.2f}", flush=True)
 
 
 if __name__ == "__main__":

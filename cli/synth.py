@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import click
-import numpy as np
 from tqdm import tqdm
 
 from stitcher.errors import OneBevError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def _image_size(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:

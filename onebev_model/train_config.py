@@ -99,8 +99,9 @@ PRESETS: dict[str, TrainConfig] = {
     # Sized so that the synthetic nuScenes-360 set (onebev-synth, v1.0-mini splits, 64 + 16 frames) is
     # learnt in a few minutes on 2 CPU cores.
     "tiny": TrainConfig(
-        model="onebev-tiny", input_size=(64, 1024), epochs=6, lr=2e-3, warmup_epochs=0.5, cosine_epochs=5.5,
+        model="onebev-tiny", input_size=(64, 1024), epochs=10, lr=5e-3, warmup_epochs=0.25, cosine_epochs=9.75,
         batch_size=2, eval_batch_size=4, num_workers=1, amp="off", train_split="mini_train", val_split="mini_val",
+        eval_every=2, drop_path_rate=0.0,
     ),
 }
 

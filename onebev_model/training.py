@@ -173,6 +173,10 @@ def evaluate(
     """
     runtime = runtime or Runtime(0, 1, device)
     reporter = reporter or SilentReporter()
+    if runtime.distributed:
+        # BatchNorm running statistics drift apart across ranks; score rank 0's (the checkpointed) ones.
+        for buffer in model.buffers():
+            dist.broadcast(buffer, src=0)
     frames = Subset(dataset, range(runtime.rank, len(dataset), runtime.world_size))
     loader = DataLoader(frames, batch_size=batch_size, num_workers=num_workers, collate_fn=collate,
                         worker_init_fn=worker_init, pin_memory=device.type == "cuda")
@@ -308,7 +312,8 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
         prior = checkpoint["label_prior"]
         rng = checkpoint["rng"]
         restore_rng(rng[runtime.rank] if len(rng) == runtime.world_size else rng[0])
-        reporter.info(f"resuming {last_path} after epoch {epoch} (step {step})")
+        reporter.info(f"resuming {last_path} after epoch {epoch} (step {step})"
+                      + (f"; --pretrained {pretrained} is not loaded over its weights" if pretrained else ""))
     raw_model = model
     if runtime.distributed:
         # outnorm of backbone stage 0 feeds nothing (spec 1.1): tell DDP some parameters get no grad.

@@ -112,9 +112,11 @@ def preview_frame(out_dir: str | Path, split: str, index: int, out_path: str | P
     with ShardReader(path) as reader:
         frame_id = reader.frame_id(index)
         pano = decode_image_bytes(reader.pano_bytes(index), f"{path} frame {index} pano")
+        scene = reader.scene(index)
+        # DeepAccident frame ids already hold the scenario name; nuScenes tokens say nothing of the scene.
+        where = frame_id if scene in frame_id else f"{frame_id} (scene {scene})"
         frame_figure(pano, reader.bev(index), manifest["dataset"], manifest["classes"], out_path,
-                     title=f"{manifest['dataset']} {split}: {frame_id} (scene {reader.scene(index)})",
-                     range_m=manifest["bev"]["range_m"])
+                     title=f"{manifest['dataset']} {split}: {where}", range_m=manifest["bev"]["range_m"])
     return frame_id
 
 

@@ -22,7 +22,7 @@ from onebev_model.training import batches
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.panorama import column_azimuth
-from stitcher.shards import ShardWriter, make_manifest, read_manifest, shard_relpath, write_manifest
+from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
 
 BEV = 200
 

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import shapely
 from click.testing import CliRunner
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -16,19 +19,22 @@ from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
 from nuscenes.utils import splits
 from pyquaternion import Quaternion
-import shapely
 from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
 from shapely.ops import unary_union
 
 from cli.synth import main as synth_cli
 from stitcher.camera import Camera
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASSES
+from stitcher.errors import DataError
 from stitcher.palette import palette
 from stitcher.synth import make_nuscenes
-from stitcher.synth.contact_sheet import MARKER_RADIUS, SURROUND_ORDER, nuscenes_contact_sheet, write_contact_sheet
-from stitcher.synth.raster import ASPHALT, GRASS, GROUND_COLOURS
-from stitcher.synth.render import Scene, camera_rays, cast_rays
+from stitcher.synth.caster import MAX_DISTANCE_M
+from stitcher.synth.contact_sheet import (MARKER_RADIUS, SURROUND_ORDER, compose, nuscenes_contact_sheet,
+                                          write_contact_sheet)
 from stitcher.synth.nuscenes import scene_names
+from stitcher.synth.raster import ASPHALT, GRASS, GROUND_COLOURS
+from stitcher.synth.render import Scene, camera_rays, cast_rays, render_camera, render_rays
+from stitcher.synth.rig import nuscenes_rig
 from stitcher.synth.world import Box, Pose, World, make_world
 
 SEED = 3
@@ -211,6 +217,12 @@ def test_contact_sheet_tiles_are_the_first_frames_jpegs_in_surround_order(root, 
         np.testing.assert_array_equal(image[top:top + h, left:left + w], small)
 
 
+def test_contact_sheet_refuses_cameras_of_different_sizes():
+    images = [np.zeros((9, 16, 3), np.uint8)] * 5 + [np.zeros((18, 32, 3), np.uint8)]
+    with pytest.raises(DataError, match="camera CAM_BACK_RIGHT: image is 32x18"):
+        compose(images, NUSCENES_CAMERAS, np.zeros((4, 4, 3), np.uint8), [], "title", "map")
+
+
 def test_contact_sheet_map_shows_the_world_around_the_lidar_forward_up(root, nusc):
     sheet, layout = nuscenes_contact_sheet(root, "v1.0-mini", tile_width=SIZE[0])
     top, left, side, _ = layout.map_box
@@ -287,7 +299,63 @@ def test_ray_aimed_at_a_box_hits_its_surface_first(x, y, z, yaw, length, width, 
     c, s = math.cos(yaw), math.sin(yaw)
     local = np.array([c * hit[0] + s * hit[1], -s * hit[0] + c * hit[1], hit[2]])
     excess = np.abs(local - [0, 0, height / 2]) - [length / 2, width / 2, height / 2]
-    assert np.max(excess) == pytest.approx(0.0, abs=1e-6)  # on the surface, not inside or beyond
+    # On the surface, not inside or beyond, up to the float32 rounding of the returned distance.
+    assert np.max(excess) == pytest.approx(0.0, abs=1e-6 + np.finfo(np.float32).eps * hit_distance)
+
+
+def _brute_force_depth(origin: np.ndarray, directions: np.ndarray, boxes: list[Box]) -> np.ndarray:
+    """Hit distances by testing every ray against every box and the ground (no grid, no culling)."""
+    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        best = np.full(len(d), np.inf)
+        for b in boxes:
+            c, s = math.cos(b.yaw), math.sin(b.yaw)
+            rx, ry = origin[0] - b.x, origin[1] - b.y
+            lo = np.array([c * rx + s * ry, -s * rx + c * ry, origin[2] - b.height / 2])
+            ld = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+            half = np.array([b.length, b.width, b.height]) / 2
+            t0, t1 = (-half - lo) / ld, (half - lo) / ld
+            t_in, t_out = np.minimum(t0, t1).max(axis=1), np.maximum(t0, t1).min(axis=1)
+            best = np.minimum(best, np.where((t_in <= t_out) & (t_in > 1e-6), t_in, np.inf))
+        ground = np.where(d[:, 2] < -1e-9, -origin[2] / d[:, 2], np.inf)
+    depth = np.where(best <= ground, best, ground)
+    return np.where(depth < MAX_DISTANCE_M, depth, np.inf)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_grid_and_horizon_culling_find_the_same_nearest_hit_as_testing_every_box(seed):
+    rng = np.random.default_rng(seed)
+    boxes = [Box("building" if h > 3 else "vehicle", *rng.uniform(-80, 80, 2), *rng.uniform(0.3, 25, 2), h,
+                 rng.uniform(-math.pi, math.pi), (90, 90, 90)) for h in rng.uniform(0.5, 30, 40)]
+    world = World("singapore-onenorth", 0, [], boxes, LineString([(0, 0), (1, 0)]))
+    origin = np.array([*rng.uniform(-60, 60, 2), rng.uniform(0.3, 35)])
+    directions = rng.normal(size=(3000, 3)) * (1, 1, 0.3)  # many rays near the horizon
+    expected = _brute_force_depth(origin, directions, boxes)
+    scene = Scene(world)
+    shared = cast_rays(scene, origin[None], directions).depth  # one origin: grid + horizon culling
+    per_ray = cast_rays(scene, np.repeat(origin[None], len(directions), axis=0), directions).depth  # grid only
+    np.testing.assert_allclose(shared, expected, rtol=1e-5)
+    np.testing.assert_array_equal(shared, per_ray)
+
+
+@pytest.mark.parametrize("size, distance", [((96, 54), 90.0), ((33, 17), 230.0)])
+def test_render_camera_makes_the_same_rays_as_camera_rays(size, distance):
+    world = make_world("boston-seaport", 1)
+    scene, pose = Scene(world), world.pose_at(distance)
+    for camera in nuscenes_rig(size):
+        origin, rays = camera_rays(camera, pose)
+        np.testing.assert_array_equal(render_camera(scene, camera, pose),
+                                      render_rays(scene, origin, rays).reshape(size[1], size[0], 3))
+
+
+def test_scene_names_are_the_devkits_without_importing_it():
+    assert scene_names("v1.0-mini") == splits.mini_train + splits.mini_val
+    assert scene_names("v1.0-trainval", 30) == splits.train[:20] + splits.val[:10]
+    assert scene_names("v1.0-test", 3) == splits.test[:3]
+    probe = "import sys; from stitcher.synth.nuscenes import scene_names; scene_names('v1.0-trainval'); " \
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'nuscenes'))"
+    assert subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout == "[]\n"
 
 
 def test_cli_writes_the_tree_and_the_ideal_panorama(tmp_path):

@@ -28,7 +28,7 @@ from stitcher.preview import prediction_figure_size_px
 
 # Two optimiser steps per epoch on four frames; a high drop-path rate makes the losses depend on the RNG state.
 TOY_OPTIONS = {"input_size": "32x512", "epochs": "3", "num_workers": "0", "warmup_epochs": "0",
-               "cosine_epochs": "6", "drop_path_rate": "0.5"}
+               "cosine_epochs": "6", "drop_path_rate": "0.5", "eval_every": "1"}
 
 
 def losses(run: Path) -> list[float]:

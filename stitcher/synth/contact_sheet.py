@@ -4,7 +4,7 @@ Layout (BGR, pixels): a title band; two rows of three camera tiles, each under a
 row FRONT_LEFT, FRONT, FRONT_RIGHT, back row BACK_LEFT, BACK, BACK_RIGHT (C3 C4 C5 / C2 C1 C6) -- so the
 left cameras sit on the left as in a bird's-eye view; to their right a square map panel as tall as the two
 rows, forward up and the ego's left on the left (:func:`stitcher.palette.bev_to_screen`), the ego marked at
-its centre by a dot and an arrow pointing forward; then the class legend. Tiles are the decoded JPEGs,
+its centre by a triangle pointing forward; then the class legend. Tiles are the decoded JPEGs,
 shrunk with ``cv2.INTER_AREA`` when wider than the tile width (never enlarged), so a tile shows exactly
 what the dataset holds.
 
@@ -27,6 +27,7 @@ from pyquaternion import Quaternion
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS, NUSCENES_CLASSES
 from stitcher.errors import DataError, OneBevError
 from stitcher.palette import bev_to_screen, colorize, palette
+from stitcher.synth.deepaccident import BEV_RESOLUTION_M
 from stitcher.synth.files import write_image
 
 # C1..C6 indices in sheet order: front row FRONT_LEFT, FRONT, FRONT_RIGHT; back row BACK_LEFT, BACK, BACK_RIGHT.
@@ -64,6 +65,7 @@ class SheetLayout:
 
     @property
     def map_box(self) -> tuple[int, int, int, int]:
+        """Box of the map panel, right of the tiles, level with the first tile's top."""
         return TITLE_H + CAPTION_H, 3 * self.tile_width, self.panel_side, self.panel_side
 
     def size(self, legend_entries: int) -> tuple[int, int]:
@@ -90,12 +92,12 @@ def _text(canvas: np.ndarray, text: str, left: int, top: int, width: int, height
 
 
 def _mark_ego(panel: np.ndarray) -> None:
-    """A dot at the panel's centre with an arrow pointing forward (up), outlined so it shows on any class."""
-    centre = (panel.shape[1] // 2, panel.shape[0] // 2)
-    tip = (centre[0], centre[1] - (MARKER_RADIUS - 2))
-    for colour, thickness in ((_OUTLINE_BGR, 4), (_MARKER_BGR, 2)):
-        cv2.circle(panel, centre, 3 + thickness // 2, colour, -1, cv2.LINE_AA)
-        cv2.arrowedLine(panel, centre, tip, colour, thickness, cv2.LINE_AA, tipLength=0.45)
+    """The ego at the panel's centre: a red triangle pointing forward (up), outlined so it shows on any class."""
+    cx, cy, r = panel.shape[1] // 2, panel.shape[0] // 2, MARKER_RADIUS - 2
+    triangle = np.array([(cx, cy - r), (cx - r * 2 // 3, cy + r * 2 // 3), (cx + r * 2 // 3, cy + r * 2 // 3)],
+                        dtype=np.int32)
+    cv2.polylines(panel, [triangle], True, _OUTLINE_BGR, 3, cv2.LINE_AA)
+    cv2.fillPoly(panel, [triangle], _MARKER_BGR, cv2.LINE_AA)
 
 
 def compose(images: Sequence[np.ndarray], names: Sequence[str], map_rgb: np.ndarray,
@@ -112,6 +114,12 @@ def compose(images: Sequence[np.ndarray], names: Sequence[str], map_rgb: np.ndar
         map_caption: text above the map panel.
         tile_width: widest camera tile, pixels.
     """
+    if len(images) != len(SURROUND_ORDER) or len(names) != len(images):
+        raise DataError(f"a contact sheet needs six camera images and names, got {len(images)} and {len(names)}")
+    for name, image in zip(names, images):
+        if image.shape != images[0].shape:
+            raise DataError(f"camera {name}: image is {image.shape[1]}x{image.shape[0]}, "
+                            f"{names[0]} is {images[0].shape[1]}x{images[0].shape[0]}; a sheet needs one size")
     tiles = [_tile(image, tile_width) for image in images]
     layout = SheetLayout(*tiles[0].shape[:2])
     sheet = np.full((*layout.size(len(legend)), 3), _BAND_BGR, dtype=np.uint8)
@@ -163,7 +171,9 @@ def nuscenes_contact_sheet(root: str | Path, version: str, tile_width: int = TIL
     Reads the tables as plain JSON (only six of them); the map panel is the devkit's mask of the 100 m
     patch around LIDAR_TOP (lidar2global = ego2global @ lidar2ego).
     """
-    from stitcher.sources.nuscenes_map import rasterizer_for  # imports the devkit: only when a sheet is drawn
+    # Imports the devkit, so only when a sheet is drawn; not the cached ``rasterizer_for``, since a root
+    # synthesised again into the same folder would then show the map of the earlier one.
+    from stitcher.sources.nuscenes_map import MapRasterizer
 
     root = Path(root)
     tables = {name: _load_table(root / version, name)
@@ -172,18 +182,21 @@ def nuscenes_contact_sheet(root: str | Path, version: str, tile_width: int = TIL
         raise DataError(f"{root / version / 'scene.json'}: no scenes")
     scene = next(iter(tables["scene"].values()))
     sample_token = scene["first_sample_token"]
-    sensors, calibrations = tables["sensor"], tables["calibrated_sensor"]
-    data = {sensors[calibrations[sd["calibrated_sensor_token"]]["sensor_token"]]["channel"]: sd
-            for sd in tables["sample_data"].values() if sd["sample_token"] == sample_token and sd["is_key_frame"]}
-    missing = [ch for ch in (*NUSCENES_CAMERAS, "LIDAR_TOP") if ch not in data]
-    if missing:
-        raise DataError(f"{root / version / 'sample_data.json'}: sample {sample_token} lacks {', '.join(missing)}")
+    try:
+        sensors, calibrations = tables["sensor"], tables["calibrated_sensor"]
+        data = {sensors[calibrations[sd["calibrated_sensor_token"]]["sensor_token"]]["channel"]: sd
+                for sd in tables["sample_data"].values() if sd["sample_token"] == sample_token and sd["is_key_frame"]}
+        missing = [ch for ch in (*NUSCENES_CAMERAS, "LIDAR_TOP") if ch not in data]
+        if missing:
+            raise DataError(f"{root / version / 'sample_data.json'}: sample {sample_token} lacks {', '.join(missing)}")
+        lidar = data["LIDAR_TOP"]
+        lidar2global = (_matrix(tables["ego_pose"][lidar["ego_pose_token"]])
+                        @ _matrix(calibrations[lidar["calibrated_sensor_token"]]))
+        location = tables["log"][scene["log_token"]]["location"]
+    except KeyError as exc:
+        raise DataError(f"{root / version}: a table links to a missing record or field ({exc})") from exc
     images = [_read_jpeg(root / data[channel]["filename"]) for channel in NUSCENES_CAMERAS]
-    lidar = data["LIDAR_TOP"]
-    lidar2global = (_matrix(tables["ego_pose"][lidar["ego_pose_token"]])
-                    @ _matrix(calibrations[lidar["calibrated_sensor_token"]]))
-    location = tables["log"][scene["log_token"]]["location"]
-    labels = rasterizer_for(root, location).labels(lidar2global)
+    labels = MapRasterizer(root, location).labels(lidar2global)
     colours = palette("nuscenes-360")
     return compose(images, NUSCENES_CAMERAS, colorize(bev_to_screen(labels), "nuscenes-360"),
                    list(zip(NUSCENES_CLASSES, map(tuple, colours))),
@@ -213,7 +226,7 @@ def deepaccident_contact_sheet(root: str | Path, tile_width: int = TILE_WIDTH) -
         raise DataError(f"{bev_path}: not a BEV_instance_camera npz with an HxWx3+ 'data' array") from exc
     colours = palette("deepaccident")
     present = [int(t) for t in np.unique(tags) if t < len(CARLA_TAGS)]
-    side_m = tags.shape[0] * 0.1
+    side_m = tags.shape[0] * BEV_RESOLUTION_M
     known = np.where(tags < len(colours), tags, 0)  # a tag beyond CARLA's 23 shows as unlabelled
     return compose(images, DEEPACCIDENT_CAMERAS, colours[known],
                    [(f"{t} {CARLA_TAGS[t]}", tuple(colours[t])) for t in present],

@@ -14,11 +14,15 @@ its own timestamp (``synchronous=True`` renders every sensor from the lidar's po
 
 from __future__ import annotations
 
+import ast
+import functools
+import importlib.util
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -59,14 +63,31 @@ class _ScenePlan:
     start_m: float  # distance along the route at the first key frame
 
 
+@functools.lru_cache(maxsize=1)
+def _devkit_splits() -> SimpleNamespace:
+    """The scene lists of ``nuscenes.utils.splits`` (``train``, ``val``, ``test``, ``mini_train``, ...).
+
+    Importing anything under ``nuscenes`` imports the whole devkit (about 1.5 s), so this runs only
+    the module's top-level assignments -- the devkit's own list expressions -- from its source file.
+    """
+    spec = importlib.util.find_spec("nuscenes")  # finds the package without importing it
+    if spec is None or not spec.submodule_search_locations:
+        raise OneBevError("nuscenes-devkit is not installed: it names the scenes (pip install nuscenes-devkit)")
+    path = Path(spec.submodule_search_locations[0]) / "utils" / "splits.py"
+    module = ast.parse(path.read_text(), str(path))
+    module.body = [node for node in module.body if isinstance(node, ast.Assign)]
+    namespace: dict[str, Any] = {}
+    exec(compile(module, str(path), "exec"), namespace)
+    return SimpleNamespace(**{k: v for k, v in namespace.items() if isinstance(v, list)})
+
+
 def scene_names(version: str, scenes: int | None = None) -> list[str]:
     """Scene names of ``version`` from ``nuscenes.utils.splits`` (train first, then val).
 
     mini: all 10 by default; trainval: 4 train + 2 val by default, about a third val for N;
     test: 2 test scenes by default.
     """
-    from nuscenes.utils import splits  # costs ~1.5 s (it imports the devkit), so only when needed
-
+    splits = _devkit_splits()
     if version not in VERSIONS:
         raise OneBevError(f"--version {version}: choose one of {', '.join(VERSIONS)}")
     if scenes is not None and scenes < 1:
