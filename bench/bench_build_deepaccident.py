@@ -17,7 +17,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from bench_build import stitch_floor_ms, timed_build
+from bench_build import BUILD_HEADER, build_rows, print_table
 
 from stitcher.classes import DEEPACCIDENT_TAGS
 from stitcher.sources.deepaccident import DeepAccidentSource, bev_labels, read_bev_image
@@ -46,27 +46,18 @@ def main() -> None:
     args = parser.parse_args()
     scenarios, per_scenario = (2, 4) if args.quick else (4, 6)
     with tempfile.TemporaryDirectory(prefix="bench-build-da-") as tmp:
-        root, cache = Path(tmp) / "root", Path(tmp) / "lut-cache"
+        root = Path(tmp) / "root"
         make_deepaccident(root, scenarios_per_split={"train": scenarios - 1, "val": 1},
                           frames_per_scenario=per_scenario, image_size=(1600, 900), bev_size=1200)
         source = DeepAccidentSource(root)
         start = time.perf_counter()
         frames = [f for split in source.plan(source.default_splits()).values() for f in split]
         plan_ms = (time.perf_counter() - start) / len(frames) * 1000.0
-        floor = stitch_floor_ms(source, cache, repeats=len(frames))
         bev = [read_bev_image(f.label_key.bev_path) for f in frames]
         fast, reference = mean_ms(bev_labels, bev), mean_ms(reference_labels, bev)
         read = mean_ms(lambda f: read_bev_image(f.label_key.bev_path), frames, repeats=1)
-        rows = [("stitch floor (1 thread)", "-", "-", "-", f"{1000.0 / floor:.1f}", f"{floor:.0f}", "1.00")]
-        for workers in (1, 2):
-            count, wall, steady = timed_build(source, Path(tmp) / f"out-{workers}", cache, workers)
-            per_frame = workers / steady * 1000.0  # ms of one worker per frame, start-up excluded
-            rows.append((f"build, {workers} worker{'s' * (workers > 1)}", str(count), f"{wall:.2f}",
-                         f"{count / wall:.1f}", f"{steady:.1f}", f"{per_frame:.0f}", f"{per_frame / floor:.2f}"))
-    header = ("run", "frames", "wall s", "frames/s (whole)", "frames/s (steady)", "ms/frame/worker", "x floor")
-    widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
-    for row in (header, *rows):
-        print("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths))))
+        rows = build_rows(source, Path(tmp))
+    print_table(BUILD_HEADER, rows)
     print(f"per frame: plan {plan_ms:.2f} ms (calib pickle + rig reuse); BEV npz read {read:.1f} ms; "
           f"label {fast:.2f} ms vs reference one-hot-then-resize {reference:.2f} ms ({reference / fast:.1f}x)")
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import random
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,24 +23,24 @@ from onebev_model import OneBEV, ModelConfig
 from stitcher.errors import DataError, OneBevError
 
 
-def save_atomic(state: dict[str, Any], path: Path) -> None:
-    """Write ``state`` to ``path`` through a temporary file, so a crash never leaves a truncated one."""
+def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
+    """Let ``write`` fill a temporary file beside ``path``, then rename it: a crash never leaves a truncated file."""
     temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        torch.save(state, temporary)
+        write(temporary)
         os.replace(temporary, path)
     finally:
         temporary.unlink(missing_ok=True)
 
 
+def save_atomic(state: dict[str, Any], path: Path) -> None:
+    """Write ``state`` to ``path`` atomically."""
+    _replace_atomically(path, lambda temporary: torch.save(state, temporary))
+
+
 def copy_atomic(source: Path, target: Path) -> None:
-    """Copy ``source`` to ``target`` through a temporary file (best.pt from last.pt)."""
-    temporary = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-    try:
-        shutil.copyfile(source, temporary)
-        os.replace(temporary, target)
-    finally:
-        temporary.unlink(missing_ok=True)
+    """Copy ``source`` to ``target`` atomically (best.pt from last.pt)."""
+    _replace_atomically(target, lambda temporary: shutil.copyfile(source, temporary))
 
 
 def load_checkpoint(path: str | Path, option: str = "--checkpoint") -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""Shared test fixtures: paths to the genuine nuScenes frame shipped in ../shared."""
+"""Shared test fixtures: the genuine nuScenes frame shipped in ../shared, a private table cache."""
 
 from __future__ import annotations
 
@@ -17,3 +17,12 @@ def scene_0061() -> Path:
     if not SCENE_0061.is_dir():
         pytest.fail(f"missing test data {SCENE_0061}: the shared/ folder must sit beside the repository")
     return SCENE_0061
+
+
+@pytest.fixture(scope="session", autouse=True)
+def lut_cache(tmp_path_factory) -> Path:
+    """One lookup-table cache for the whole run (also seen by CLI subprocesses), never ~/.cache."""
+    cache = tmp_path_factory.mktemp("lut-cache")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("ONEBEV_CACHE_DIR", str(cache))
+        yield cache

@@ -38,15 +38,6 @@ FRAMES_PER_SCENE = 3
 SHARD_SIZE = 2
 
 
-@pytest.fixture(scope="module", autouse=True)
-def lut_cache(tmp_path_factory) -> Path:
-    """One lookup-table cache for every build here (also for the CLI subprocess), not ~/.cache."""
-    cache = tmp_path_factory.mktemp("lut-cache")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("ONEBEV_CACHE_DIR", str(cache))
-        yield cache
-
-
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("nuscenes-synth")

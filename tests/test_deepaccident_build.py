@@ -28,15 +28,6 @@ FRAMES = 3
 SHARD_SIZE = 2
 
 
-@pytest.fixture(scope="module", autouse=True)
-def lut_cache(tmp_path_factory) -> Path:
-    """One lookup-table cache for every build here, not ~/.cache."""
-    cache = tmp_path_factory.mktemp("lut-cache")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("ONEBEV_CACHE_DIR", str(cache))
-        yield cache
-
-
 @pytest.fixture(scope="module")
 def synth_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("deepaccident-synth")
