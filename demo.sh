@@ -5,12 +5,15 @@
 set -euo pipefail
 OUT=${1:-demo-out}
 BIN=.venv/bin
+rm -rf "$OUT"  # a fresh run every time: the demo writes everything it shows
 mkdir -p "$OUT"
 step() { printf '\n\033[1m== %s\033[0m\n' "$*"; }
 
 step "1/7 synthesise a nuScenes root and a DeepAccident root"
-$BIN/onebev-synth nuscenes --out "$OUT/nuscenes-raw" --preview "$OUT/nuscenes-contact-sheet.png"
-$BIN/onebev-synth deepaccident --out "$OUT/deepaccident-raw" --image-size 800x450
+$BIN/onebev-synth nuscenes --out "$OUT/nuscenes-raw" --frames-per-scene 24 \
+    --preview "$OUT/nuscenes-contact-sheet.png"
+$BIN/onebev-synth deepaccident --out "$OUT/deepaccident-raw" --image-size 800x450 \
+    --preview "$OUT/deepaccident-contact-sheet.png"
 
 step "2/7 build nuScenes-360 and DeepAccident-360"
 $BIN/onebev-build nuscenes --root "$OUT/nuscenes-raw" --version v1.0-mini --out "$OUT/nuscenes360"
@@ -19,6 +22,7 @@ $BIN/onebev-build deepaccident --root "$OUT/deepaccident-raw" --out "$OUT/deepac
 step "3/7 class statistics"
 $BIN/onebev-stats "$OUT/nuscenes360" --plot "$OUT/nuscenes360-stats.png"
 $BIN/onebev-stats "$OUT/deepaccident360"
+$BIN/onebev-stats --raw deepaccident "$OUT/deepaccident-raw" --plot "$OUT/deepaccident-raw-tags.png"
 
 step "4/7 preview of one frame"
 $BIN/onebev-show "$OUT/nuscenes360" --split mini_val --index 0 --out "$OUT/nuscenes360-frame.png"

@@ -96,12 +96,13 @@ PRESETS: dict[str, TrainConfig] = {
     "deepaccident-360": TrainConfig(
         model="onebev-deepaccident", input_size=(180, 3200), epochs=50, lr=8e-4, warmup_epochs=2, cosine_epochs=48,
     ),
-    # Sized so that the synthetic nuScenes-360 set (onebev-synth, v1.0-mini splits, 64 + 16 frames) is
-    # learnt in a few minutes on 2 CPU cores.
+    # Sized so that the demo's synthetic nuScenes-360 set (onebev-synth --frames-per-scene 24, v1.0-mini
+    # splits, 192 + 48 frames) is learnt in a few minutes on 2 CPU cores. Mirroring doubles the few
+    # layouts; measured on that set it beats no augmentation and also shifting by 90 degrees.
     "tiny": TrainConfig(
-        model="onebev-tiny", input_size=(64, 1024), epochs=10, lr=5e-3, warmup_epochs=0.25, cosine_epochs=9.75,
+        model="onebev-tiny", input_size=(64, 1024), epochs=12, lr=5e-3, warmup_epochs=0.25, cosine_epochs=11.75,
         batch_size=2, eval_batch_size=4, num_workers=1, amp="off", train_split="mini_train", val_split="mini_val",
-        eval_every=2, drop_path_rate=0.0,
+        eval_every=3, drop_path_rate=0.0, mirror_augment=True,
     ),
 }
 
