@@ -11,7 +11,6 @@ the 17 DeepAccident-360 classes were chosen (paper Figure 5b).
 
 from __future__ import annotations
 
-import zipfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 from stitcher.classes import CARLA_TAGS
 from stitcher.errors import DataError
 from stitcher.shards import ShardReader, manifest_shards, read_manifest
+from stitcher.sources.deepaccident import read_bev_image, read_split_file
 
 PRESENCE_MIN_PIXELS = 2  # the paper: "considered present if at least two pixels belong to that class"
 ALL_SPLITS = "all"
@@ -146,36 +146,6 @@ def _add_shard(counts: ClassCounts, path: Path, listed_frames: int) -> None:
         counts.add(np.stack(per_frame))
 
 
-def raw_split_scenarios(root: str | Path, split: str) -> list[tuple[str, str]]:
-    """``(scenario_type, scenario)`` pairs of a DeepAccident split file ``<root>/<split>.txt``."""
-    path = Path(root) / f"{split}.txt"
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except OSError as err:
-        raise DataError(f"{path}: cannot read the DeepAccident split file ({err.strerror})") from err
-    pairs = []
-    for number, line in enumerate(lines, start=1):
-        fields = line.split()
-        if not fields:
-            continue
-        if len(fields) != 2:
-            raise DataError(f"{path}:{number}: expected '<scenario_type> <scenario>', got {line!r}")
-        pairs.append((fields[0], fields[1]))
-    return pairs
-
-
-def raw_tag_image(path: Path) -> np.ndarray:
-    """The CARLA semantic tag image (H, W) uint8 of one ``BEV_instance_camera`` npz (key ``data``)."""
-    try:
-        with np.load(path) as npz:
-            data = npz["data"]
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
-        raise DataError(f"{path}: not a BEV_instance_camera npz with key 'data' ({err})") from err
-    if data.ndim != 3 or data.shape[2] not in (3, 4) or data.dtype != np.uint8:
-        raise DataError(f"{path}: expected an (H, W, 3|4) uint8 image, got {data.shape} {data.dtype}")
-    return data[:, :, _TAG_CHANNEL]
-
-
 def raw_tag_pixels(tags: np.ndarray, path: Path) -> np.ndarray:
     """Pixels of each of the 23 CARLA tags in one tag image, (23,) int64; another tag raises DataError."""
     per_tag = np.bincount(tags.ravel(), minlength=len(CARLA_TAGS))
@@ -195,7 +165,7 @@ def _raw_scenario_frames(root: Path, scenario_type: str, scenario: str) -> list[
 
 
 def _raw_frame_pixels(path: Path) -> np.ndarray:
-    return raw_tag_pixels(raw_tag_image(path), path)
+    return raw_tag_pixels(read_bev_image(path)[:, :, _TAG_CHANNEL], path)
 
 
 def _per_frame(paths: list[Path], workers: int) -> np.ndarray:
@@ -221,7 +191,7 @@ def raw_deepaccident_stats(root: str | Path, split: str = ALL_SPLITS, workers: i
     counts = ClassCounts(CARLA_TAGS)
     splits = {}
     for name in names:
-        scenarios = raw_split_scenarios(root, name)
+        scenarios = read_split_file(root / f"{name}.txt")
         paths = [path for scenario_type, scenario in scenarios
                  for path in _raw_scenario_frames(root, scenario_type, scenario)]
         if paths:

@@ -14,7 +14,7 @@ from stitcher.camera import Rig
 from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.codec import decode_image
 from stitcher.lut import build_lookup_table, get_lookup_table
-from stitcher.panorama import project_rays, ray_directions
+from stitcher.panorama import ray_directions
 from stitcher.synth.rig import nuscenes_rig
 
 

@@ -71,6 +71,29 @@ def bev_labels(image: np.ndarray) -> np.ndarray:
     return (classes[None] == np.arange(len(DEEPACCIDENT_TAGS), dtype=np.uint8)[:, None, None]).view(np.uint8)
 
 
+def read_split_file(path: Path) -> list[tuple[str, str]]:
+    """(scenario_type, scenario) per non-blank line of a split file (``train.txt``, ...).
+
+    Raises:
+        DataError: naming the file when it is missing, unreadable or has a malformed line.
+    """
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise DataError(f"{path}: missing DeepAccident split file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise DataError(f"{path}: cannot read split file ({error})") from None
+    scenarios = []
+    for number, line in enumerate(lines, start=1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 2:
+            raise DataError(f"{path}: line {number} is {line.strip()!r}, expected '<scenario_type> <scenario>'")
+        scenarios.append((fields[0], fields[1]))
+    return scenarios
+
+
 def read_bev_image(path: str | os.PathLike) -> np.ndarray:
     """The ``data`` array of a BEV_instance_camera ``.npz``: (W, W, 3 or 4) uint8.
 
@@ -149,23 +172,7 @@ class DeepAccidentSource(DataSource):
         return self.root / SPLIT_FILES[split]
 
     def _scenarios(self, split: str) -> list[tuple[str, str]]:
-        """(scenario_type, scenario) per non-blank line of the split file."""
-        path = self._split_file(split)
-        try:
-            lines = path.read_text(encoding="utf-8").splitlines()
-        except FileNotFoundError:
-            raise DataError(f"{path}: missing DeepAccident split file") from None
-        except (OSError, UnicodeDecodeError) as error:
-            raise DataError(f"{path}: cannot read split file ({error})") from None
-        scenarios = []
-        for number, line in enumerate(lines, start=1):
-            fields = line.split()
-            if not fields:
-                continue
-            if len(fields) != 2:
-                raise DataError(f"{path}: line {number} is {line.strip()!r}, expected '<scenario_type> <scenario>'")
-            scenarios.append((fields[0], fields[1]))
-        return scenarios
+        return read_split_file(self._split_file(split))
 
     def _agent_dir(self, scenario_type: str, folder: str, scenario: str) -> Path:
         return self.root / scenario_type / AGENT / folder / scenario
