@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -26,3 +27,11 @@ def lut_cache(tmp_path_factory) -> Path:
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("ONEBEV_CACHE_DIR", str(cache))
         yield cache
+
+
+@pytest.fixture
+def broken_root(synth_root, tmp_path) -> Path:
+    """A private copy of the test module's synthetic root (its ``synth_root``) that a test may damage."""
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root)
+    return root

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -26,6 +25,7 @@ from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
+from build_checks import assert_fails_naming
 from cli.build import main
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
 from stitcher.codec import decode_panorama
@@ -224,24 +224,6 @@ def test_other_options_into_the_same_out_are_refused(synth_root, tmp_path) -> No
 
 
 # ---- errors ---------------------------------------------------------------------------------------
-
-@pytest.fixture
-def broken_root(synth_root, tmp_path) -> Path:
-    """A private copy of the synthetic root that a test may damage."""
-    root = tmp_path / "root"
-    shutil.copytree(synth_root, root)
-    return root
-
-
-def assert_fails_naming(result, culprit: str, out: Path | None = None) -> None:
-    assert result.exit_code != 0
-    message = [line for line in result.output.splitlines() if line.startswith("Error:")]
-    assert len(message) == 1 and culprit in message[0], result.output
-    if out is not None:
-        assert not (out / "manifest.json").exists()
-        leftovers = [p for p in out.rglob("*.h5*") if p.suffix != ".h5"]
-        assert leftovers == []
-
 
 def test_wrong_root(tmp_path) -> None:
     assert_fails_naming(build(*common(tmp_path / "nowhere", tmp_path / "out")), str(tmp_path / "nowhere"))

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from build_checks import assert_fails_naming
 from cli.build import main
 from stitcher.classes import DEEPACCIDENT_CAMERAS, DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
 from stitcher.codec import decode_panorama
@@ -134,23 +135,6 @@ def test_limit(synth_root, tmp_path) -> None:
 
 
 # ---- errors ---------------------------------------------------------------------------------------
-
-@pytest.fixture
-def broken_root(synth_root, tmp_path) -> Path:
-    """A private copy of the synthetic root that a test may damage."""
-    root = tmp_path / "root"
-    shutil.copytree(synth_root, root)
-    return root
-
-
-def assert_fails_naming(result, culprit: str, out: Path | None = None) -> None:
-    assert result.exit_code != 0
-    message = [line for line in result.output.splitlines() if line.startswith("Error:")]
-    assert len(message) == 1 and culprit in message[0], result.output
-    if out is not None:
-        assert not (out / "manifest.json").exists()
-        assert [p for p in out.rglob("*.h5*") if p.suffix != ".h5"] == []
-
 
 def val_frame(root: Path, position: int = 1) -> tuple[str, Path]:
     """(frame_id, label file) of a val frame."""
