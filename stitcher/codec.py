@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from stitcher.errors import DataError
+from stitcher.inputs import read_bytes
 
 CODECS = ("jpeg", "png")
 _EXTENSIONS = {"jpeg": ".jpg", "png": ".png"}
@@ -44,12 +45,7 @@ def decode_image(path: str | os.PathLike) -> np.ndarray:
     Raises:
         DataError: naming the file when it is missing, unreadable or corrupt.
     """
-    try:
-        with open(path, "rb") as handle:
-            data = handle.read()
-    except OSError as error:
-        raise DataError(f"{path}: cannot read image ({error.strerror or error})") from None
-    return decode_image_bytes(data, str(path))
+    return decode_image_bytes(read_bytes(path, "image"), str(path))
 
 
 def encode_panorama(image: np.ndarray, codec: str = "jpeg", quality: int = 95) -> bytes:

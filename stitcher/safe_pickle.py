@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from stitcher.errors import DataError
+from stitcher.inputs import read_bytes
 
 
 def _numpy_globals() -> dict[str, Any]:
@@ -78,9 +79,4 @@ def loads(data: bytes, name: str) -> Any:
 
 def load(path: str | os.PathLike) -> Any:
     """Read and unpickle a file with :func:`loads`; DataError naming the file if it cannot be read."""
-    try:
-        with open(path, "rb") as handle:
-            data = handle.read()
-    except OSError as error:
-        raise DataError(f"{path}: cannot read pickle ({error.strerror or error})") from None
-    return loads(data, str(path))
+    return loads(read_bytes(path, "pickle"), str(path))
