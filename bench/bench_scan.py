@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from onebev_model.selective_scan import selective_scan_fn, selective_scan_reference
+from onebev_model.scan import selective_scan_fn, selective_scan_reference
 
 N_STATE, GROUPS = 16, 4
 NAIVE_PREFIX = {"fwd": 2000, "fwd+bwd": 500}

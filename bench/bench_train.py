@@ -22,14 +22,14 @@ import cv2
 import numpy as np
 import torch
 
-from onebev_model import build_model
+from onebev_model import OneBEV
 from onebev_model.data import ShardDataset, collate
-from onebev_model.train_config import PRESETS
+from onebev_model.training_config import PRESETS
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
 from stitcher.shards import ShardReader, ShardWriter
 
-PAPER_INPUT = PRESETS["nuscenes-360"].input_size
+PAPER_INPUT = PRESETS["nuscenes-360"].model.input_size
 
 
 def photo_like_panorama(rng: np.random.Generator) -> np.ndarray:
@@ -82,10 +82,10 @@ def bench_loading(frames: int, repeats: int) -> list[tuple[str, str]]:
 def bench_step(steps: int) -> list[tuple[str, str]]:
     cfg = PRESETS["tiny"]
     torch.manual_seed(0)
-    model = build_model(cfg.model, input_size=cfg.input_size).train()
+    model = OneBEV(cfg.model).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     batch = collate([{
-        "image": torch.randint(0, 256, (3, *cfg.input_size), dtype=torch.uint8),
+        "image": torch.randint(0, 256, (3, *cfg.model.input_size), dtype=torch.uint8),
         "bev": (torch.rand(len(NUSCENES_CLASSES), 200, 200) < 0.2).to(torch.uint8), "index": i,
     } for i in range(2)])
     times = []
@@ -98,7 +98,7 @@ def bench_step(steps: int) -> list[tuple[str, str]]:
         optimizer.zero_grad(set_to_none=True)
         times.append(time.perf_counter() - start)
     step = statistics.median(times[1:])
-    size = f"{cfg.input_size[0]}x{cfg.input_size[1]}"
+    size = f"{cfg.model.input_size[0]}x{cfg.model.input_size[1]}"
     return [(f"tiny train step, batch 2, {size}, {torch.get_num_threads()} threads (median of {steps})",
              f"{step:.2f} s ({2 / step:.2f} samples/s)")]
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from onebev_model import build_model
-from onebev_model.selective_scan import scan_backend
+from onebev_model.scan import scan_backend
 
 
 def synchronize(device: torch.device) -> None:

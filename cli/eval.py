@@ -9,10 +9,9 @@ from pathlib import Path
 import click
 
 from cli.train import BarReporter
-from onebev_model.checkpointing import load_checkpoint, rebuild_model
+from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
 from onebev_model.data import ShardDataset
 from onebev_model.metrics import format_table
-from onebev_model.train_config import TrainConfig
 from onebev_model.training import autocast_context, evaluate, pick_device
 from stitcher.errors import OneBevError
 
@@ -44,8 +43,8 @@ def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, basel
     """
     try:
         saved = load_checkpoint(checkpoint)
-        cfg = TrainConfig.from_dict(saved["train_config"])
-        dataset = ShardDataset.from_manifest(data, split, tuple(saved["model_config"]["input_size"]))
+        cfg = checkpoint_config(saved)
+        dataset = ShardDataset.from_manifest(data, split, cfg.model.input_size)
         if list(dataset.classes) != list(saved["classes"]):
             raise OneBevError(f"--data: {data} has classes {list(dataset.classes)} but {checkpoint} was trained "
                               f"on {list(saved['classes'])}")

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from onebev_model.checkpointing import load_checkpoint, rebuild_model
+from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
 from onebev_model.data import ShardDataset, to_network_input
 from onebev_model.training import pick_device
 from stitcher.errors import DataError, OneBevError
@@ -55,7 +55,7 @@ def main(checkpoint: Path, pano: Path | None, data: Path | None, split: str, ind
         if (pano is None) == (data is None):
             raise OneBevError("give exactly one of --pano FILE or --data OUT --index I")
         saved = load_checkpoint(checkpoint)
-        input_size = tuple(saved["model_config"]["input_size"])
+        input_size = checkpoint_config(saved).model.input_size
         image, truth, title, range_m = _load_frame(pano, data, split, index, input_size)
         torch_device = pick_device(device)
         model = rebuild_model(saved).to(torch_device)

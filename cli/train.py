@@ -9,7 +9,7 @@ from typing import TypeVar
 import click
 from tqdm import tqdm
 
-from onebev_model.train_config import PRESETS, apply_overrides, field_help, resolve
+from onebev_model.training_config import PRESETS, apply_overrides, field_help, resolve
 from onebev_model.training import saved_config, train
 from stitcher.errors import OneBevError
 
@@ -35,7 +35,8 @@ class BarReporter:
 
 
 def _override_options(command):
-    """One ``--field-name TEXT`` flag per TrainConfig field; unset flags keep the preset's value."""
+    """One ``--field-name TEXT`` flag per override (training field, model preset, flagged model field);
+    unset flags keep the preset's value."""
     for name, text in reversed(field_help().items()):
         command = click.option(f"--{name.replace('_', '-')}", name, default=None, metavar="VALUE",
                                help=text)(command)

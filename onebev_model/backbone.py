@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from onebev_model.config import ModelConfig
+from onebev_model.model_config import ModelConfig
 from onebev_model.patch import PatchEmbed, PatchMerging
 from onebev_model.vss import VSSStage, drop_path_schedule, init_vssm_weights
 
@@ -26,7 +26,7 @@ class VMambaBackbone(nn.Module):
 
     Stage i works at stride ``patch * 2**i`` with ``d_i = backbone_dim * 2**i`` channels. Output i is
     ``out_norms[i]`` applied to the stage's block output before its downsampling. Module names follow
-    VMamba's checkpoint (``layers.i.blocks.j``, ``layers.i.downsample``) up to the renames in checkpoint.py.
+    VMamba's checkpoint (``layers.i.blocks.j``, ``layers.i.downsample``) up to the renames in pretrained.py.
     """
 
     def __init__(self, config: ModelConfig, out_indices: Sequence[int]):

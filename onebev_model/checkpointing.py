@@ -1,10 +1,12 @@
 """Training checkpoints: atomic writes, safe loading, RNG state capture, model rebuild.
 
 A checkpoint is a plain dict of tensors and JSON-able values (loadable with
-``torch.load(weights_only=True)``) with the keys ``model``, ``model_name``, ``model_config``,
-``train_config``, ``optimizer``, ``scheduler``, ``scaler``, ``epoch`` (epochs completed),
-``step`` (optimiser steps done), ``rng`` (one entry per process), ``best_miou``, ``classes``,
-``dataset`` and ``label_prior`` (each class's mean training mask, (C, X, Y) float32).
+``torch.load(weights_only=True)``) with the keys ``model`` (weights), ``train_config`` (the resolved
+:class:`TrainConfig` of the run, network config included), ``optimizer``, ``scheduler``, ``scaler``,
+``epoch`` (epochs completed), ``step`` (optimiser steps done), ``rng`` (one entry per process),
+``best_miou``, ``classes``, ``dataset`` and ``label_prior`` (each class's mean training mask, (C, X, Y)
+float32). Version 0.1 checkpoints stored the network config apart, under ``model_config`` (and the
+model preset under ``model_name``); :func:`checkpoint_config` reads both layouts.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from onebev_model import OneBEV, ModelConfig
+from onebev_model import OneBEV
+from onebev_model.training_config import TrainConfig
 from stitcher.errors import DataError, OneBevError
 
 
@@ -52,15 +55,24 @@ def load_checkpoint(path: str | Path, option: str = "--checkpoint") -> dict[str,
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many kinds for a damaged or foreign file
         raise DataError(f"{path}: not a readable onebev checkpoint ({type(error).__name__}: {error})") from None
-    missing = {"model", "model_config", "classes"} - set(checkpoint if isinstance(checkpoint, dict) else ())
+    missing = {"model", "train_config", "classes"} - set(checkpoint if isinstance(checkpoint, dict) else ())
     if missing:
         raise DataError(f"{path}: not an onebev checkpoint (missing {', '.join(sorted(missing))})")
+    try:
+        checkpoint_config(checkpoint)
+    except (OneBevError, ValueError, KeyError, TypeError) as error:
+        raise DataError(f"{path}: its training config is not readable ({error})") from None
     return checkpoint
+
+
+def checkpoint_config(checkpoint: dict[str, Any]) -> TrainConfig:
+    """The resolved configuration the checkpoint was trained with (a 0.1 checkpoint's too)."""
+    return TrainConfig.from_dict(checkpoint["train_config"], legacy_model=checkpoint.get("model_config"))
 
 
 def rebuild_model(checkpoint: dict[str, Any]) -> OneBEV:
     """The trained network, rebuilt from the checkpoint's own config and weights (CPU, eval mode)."""
-    model = OneBEV(ModelConfig(**checkpoint["model_config"]))
+    model = OneBEV(checkpoint_config(checkpoint).model)
     model.load_state_dict(checkpoint["model"])
     return model.eval()
 

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from onebev_model.precision import autocast_off
-from onebev_model.selective_scan import selective_scan_fn
+from onebev_model.scan import selective_scan_fn
 
 DIRECTIONS = 4
 

@@ -1,14 +1,12 @@
-"""Parameter count per component of a model preset: ``python -m onebev_model.summary onebev-nuscenes``."""
+"""Parameter count per component of a model (the table ``onebev-summary NAME`` prints)."""
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Iterator, Sequence
 
 import torch
 from torch import nn
 
-from onebev_model.config import list_presets
 from onebev_model.model import build_model
 
 
@@ -41,18 +39,12 @@ def parameter_table(model: nn.Module) -> list[tuple[str, int]]:
 
 
 def format_table(rows: Sequence[tuple[str, int]]) -> str:
+    """The rows as aligned text, counts with thousands separators."""
     width = max(len(name) for name, _ in rows)
     return "\n".join(f"{name:<{width}}  {count:>12,}" for name, count in rows)
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m onebev_model.summary", description=__doc__)
-    parser.add_argument("preset", choices=list_presets())
-    args = parser.parse_args(argv)
-    with torch.device("meta"):  # shapes only: instant, no memory
-        model = build_model(args.preset)
-    print(format_table(parameter_table(model)))
-
-
-if __name__ == "__main__":
-    main()
+def preset_parameter_table(name: str) -> list[tuple[str, int]]:
+    """:func:`parameter_table` of the model preset ``name``, built on the meta device (shapes only: instant)."""
+    with torch.device("meta"):
+        return parameter_table(build_model(name))

@@ -11,7 +11,6 @@ counters and every process's RNG state (data order and augmentations are seeded 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import importlib.util
 import json
 import math
@@ -29,11 +28,13 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
-from onebev_model import build_model, load_pretrained_backbone
-from onebev_model.checkpointing import capture_rng, copy_atomic, load_checkpoint, restore_rng, save_atomic
+from onebev_model import OneBEV, load_pretrained_backbone
+from onebev_model.checkpointing import (
+    capture_rng, checkpoint_config, copy_atomic, load_checkpoint, restore_rng, save_atomic,
+)
 from onebev_model.data import ShardDataset, collate, worker_error_message, worker_init
 from onebev_model.metrics import BevIoU
-from onebev_model.train_config import TrainConfig
+from onebev_model.training_config import TrainConfig
 from stitcher.errors import DataError, OneBevError
 from stitcher.shards import read_manifest
 
@@ -230,14 +231,8 @@ def open_tensorboard(run_dir: Path):
 
 
 def saved_config(run_dir: str | Path) -> TrainConfig:
-    """The training config a run was last started with (``RUN/config.json``), for ``--resume``."""
-    path = Path(run_dir) / "config.json"
-    try:
-        return TrainConfig.from_dict(json.loads(path.read_text())["train"])
-    except FileNotFoundError:
-        raise OneBevError(f"--resume: {path} does not exist; is {run_dir} a training run?") from None
-    except (ValueError, KeyError, TypeError) as error:
-        raise DataError(f"{path}: not a training config ({error})") from None
+    """The resolved configuration of the run in ``run_dir``, read from ``RUN/last.pt``, for ``--resume``."""
+    return checkpoint_config(load_checkpoint(Path(run_dir) / "last.pt", "--resume"))
 
 
 def train(
@@ -273,9 +268,11 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
     # ---- data: the manifest fixes classes and label size; HDF5 files open in the workers
     manifest = read_manifest(data_dir)
     classes = list(manifest["classes"])
+    cfg = cfg.for_classes(len(classes))
+    input_size = cfg.model.input_size
     augment = {"shift_augment": cfg.shift_augment, "mirror_augment": cfg.mirror_augment, "seed": cfg.seed}
-    train_set = ShardDataset.from_manifest(data_dir, cfg.train_split, cfg.input_size, **augment)
-    val_set = ShardDataset.from_manifest(data_dir, cfg.val_split, cfg.input_size) if cfg.eval_every else None
+    train_set = ShardDataset.from_manifest(data_dir, cfg.train_split, input_size, **augment)
+    val_set = ShardDataset.from_manifest(data_dir, cfg.val_split, input_size) if cfg.eval_every else None
     sampler = DistributedSampler(train_set, num_replicas=runtime.world_size, rank=runtime.rank,
                                  shuffle=True, seed=cfg.seed)
     loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
@@ -285,10 +282,10 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
     steps_per_epoch = math.ceil(len(loader) / cfg.accum_steps)
 
     # ---- model, optimiser, schedule, scaler
-    model = build_model(cfg.model, num_classes=len(classes), **cfg.model_overrides())
+    model = OneBEV(cfg.model)
     label_size = tuple(manifest["bev"]["size"])
-    if tuple(model.config.logits_size) != label_size:
-        raise OneBevError(f"model {cfg.model} predicts {model.config.logits_size} cells but the labels in "
+    if tuple(cfg.model.logits_size) != label_size:
+        raise OneBevError(f"model {cfg.model_preset} predicts {cfg.model.logits_size} cells but the labels in "
                           f"{data_dir} are {label_size}")
     if pretrained and not resume:
         load_pretrained_backbone(model, pretrained)
@@ -326,8 +323,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
     if master:
         run_dir.mkdir(parents=True, exist_ok=True)
         config_record = {
-            "train": cfg.to_dict(), "model_name": cfg.model, "model": dataclasses.asdict(raw_model.config),
-            "data": str(data_dir), "dataset": manifest["dataset"], "classes": classes,
+            "train": cfg.to_dict(), "data": str(data_dir), "dataset": manifest["dataset"], "classes": classes,
             "world_size": runtime.world_size, "device": str(device), "steps_per_epoch": steps_per_epoch,
             "torch": torch.__version__, "python": platform.python_version(),
         }
@@ -416,8 +412,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
             dist.all_gather_object(rng_states, capture_rng())
         if master:
             state = {
-                "model": raw_model.state_dict(), "model_name": cfg.model,
-                "model_config": dataclasses.asdict(raw_model.config), "train_config": cfg.to_dict(),
+                "model": raw_model.state_dict(), "train_config": cfg.to_dict(),
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                 "scaler": scaler.state_dict(), "epoch": epoch, "step": step, "rng": rng_states,
                 "best_miou": best_miou, "classes": classes, "dataset": manifest["dataset"], "label_prior": prior,

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from onebev_model.config import ModelConfig
+from onebev_model.model_config import ModelConfig
 from onebev_model.position import sine_position_encoding
 from onebev_model.precision import autocast_off
 from onebev_model.vss import VSSStage, drop_path_schedule, init_vssm_weights

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 import onebev_model.ss2d
 
-from onebev_model.config import ModelConfig
+from onebev_model.model_config import ModelConfig
 from onebev_model.loss import focal_loss
 from onebev_model.normalization import InputNormalization
 from onebev_model.patch import PatchMerging

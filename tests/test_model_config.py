@@ -8,10 +8,12 @@ from unittest import mock
 
 import pytest
 import torch
+from click.testing import CliRunner
 
 import onebev_model.ss2d
+from cli.summary import main as summary_main
 from onebev_model import ModelConfig, OneBEV, build_model, list_presets
-from onebev_model.summary import count_parameters, format_table, main, parameter_table
+from onebev_model.summary import count_parameters, format_table, parameter_table
 
 # Spec section 3, counted on the authors' architecture.
 NUSCENES_SPLIT = {"backbone": 22_125_792, "neck": 443_264, "view_transform": 7_534_832, "head": 925_798}
@@ -68,10 +70,10 @@ def test_summary_table_subcomponents_add_up():
     assert "31,029,686" in format_table(rows)
 
 
-def test_summary_command_prints_the_table(capsys):
-    main(["onebev-deepaccident"])
-    out = capsys.readouterr().out
-    assert "view_transform" in out and out.rstrip().endswith("31,030,225")
+def test_summary_command_prints_the_table():
+    result = CliRunner().invoke(summary_main, ["onebev-deepaccident"])
+    assert result.exit_code == 0, result.output
+    assert "view_transform" in result.output and result.output.rstrip().endswith("31,030,225")
 
 
 @pytest.mark.parametrize("name", ["onebev-nuscenes", "onebev-tiny"])

@@ -12,7 +12,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onebev_model.selective_scan import scan_backend, selective_scan_fn, selective_scan_reference
+from onebev_model.scan import scan_backend, selective_scan_fn, selective_scan_reference
 
 BACKENDS = ("numba", "torch")
 ARG_NAMES = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
@@ -226,3 +226,15 @@ def test_bad_arguments_raise_naming_them(change: dict, named: str) -> None:
     inputs = {**{k: None if v is None else v.detach() for k, v in make_inputs().items()}, **change}
     with pytest.raises(ValueError, match=named):
         selective_scan_fn(**inputs)
+
+
+def test_the_old_import_path_is_a_deprecated_alias(monkeypatch):
+    import importlib
+    import sys
+
+    import onebev_model.scan
+
+    monkeypatch.delitem(sys.modules, "onebev_model.selective_scan", raising=False)
+    with pytest.deprecated_call(match="onebev_model.scan"):
+        old = importlib.import_module("onebev_model.selective_scan")
+    assert old.scan_backend is onebev_model.scan.scan_backend and old.selective_scan_fn is selective_scan_fn

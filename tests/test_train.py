@@ -21,7 +21,8 @@ from cli.eval import main as eval_main
 from cli.predict import main as predict_main
 from cli.train import main as train_main
 from onebev_model import OneBEV
-from onebev_model.train_config import PRESETS, TrainConfig, parse_value, resolve
+from onebev_model.checkpointing import checkpoint_config
+from onebev_model.training_config import PRESETS, TrainConfig, parse_value, resolve
 from onebev_model.training import TrainingDiverged, WarmupCosine, train
 from stitcher.errors import OneBevError
 from stitcher.preview import prediction_figure_size_px
@@ -69,14 +70,14 @@ def test_presets_follow_the_released_schedules():
     assert (nuscenes.lr, nuscenes.warmup_epochs, nuscenes.cosine_epochs, nuscenes.epochs) == (5e-4, 22, 28, 50)
     assert (deep.lr, deep.warmup_epochs, deep.cosine_epochs, deep.epochs) == (8e-4, 2, 48, 50)
     for cfg in (nuscenes, deep):
-        assert cfg.input_size == (180, 3200) and cfg.batch_size == 2 and cfg.grad_clip == 35
+        assert cfg.model.input_size == (180, 3200) and cfg.batch_size == 2 and cfg.grad_clip == 35
         assert cfg.warmup_factor == 0.1 and cfg.weight_decay == 0.01 and cfg.betas == (0.9, 0.999)
 
 
 def test_overrides_are_parsed_and_checked():
     cfg = resolve("nuscenes-360", {"input_size": "90x1600", "betas": "0.8,0.9", "mirror_augment": "yes",
                                    "lr": "1e-4"})
-    assert (cfg.input_size, cfg.betas, cfg.mirror_augment, cfg.lr) == ((90, 1600), (0.8, 0.9), True, 1e-4)
+    assert (cfg.model.input_size, cfg.betas, cfg.mirror_augment, cfg.lr) == ((90, 1600), (0.8, 0.9), True, 1e-4)
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(OneBevError, match="--input-size"):
         parse_value("input_size", "big")
@@ -95,7 +96,8 @@ def test_short_training_lowers_the_loss(trained):
 def test_run_folder_has_config_metrics_and_checkpoints(trained):
     config = json.loads((trained / "config.json").read_text())
     assert TrainConfig.from_dict(config["train"]) == resolve("tiny", TOY_OPTIONS)
-    assert config["model"]["input_size"] == [32, 512] and config["steps_per_epoch"] == 2
+    assert config["train"]["model"]["input_size"] == [32, 512] and config["steps_per_epoch"] == 2
+    assert checkpoint_config(checkpoint(trained)) == resolve("tiny", TOY_OPTIONS)
     records = [json.loads(line) for line in (trained / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in records] == [1, 2, 3] and [r["step"] for r in records] == [2, 4, 6]
     assert all(r["frames"] == 2 and set(r["iou@max"]) == set(config["classes"]) for r in records)
@@ -135,7 +137,7 @@ def test_train_command_errors_are_one_line(toy, tmp_path):
     unknown = runner.invoke(train_main, ["--data", str(toy), "--config", "big", "--out", str(tmp_path)])
     assert unknown.exit_code != 0 and "choose one of nuscenes-360, deepaccident-360, tiny" in unknown.output
     nothing = runner.invoke(train_main, ["--data", str(toy), "--out", str(tmp_path / "none"), "--resume"])
-    assert nothing.exit_code != 0 and "--resume" in nothing.output and "config.json" in nothing.output
+    assert nothing.exit_code != 0 and "--resume" in nothing.output and "last.pt" in nothing.output
     (tmp_path / "config.json").write_text(json.dumps({"train": resolve("tiny").to_dict()}))
     no_checkpoint = runner.invoke(train_main, ["--data", str(toy), "--out", str(tmp_path), "--resume"])
     assert no_checkpoint.exit_code != 0 and "no checkpoint at" in no_checkpoint.output
@@ -164,6 +166,29 @@ def test_eval_command_reproduces_the_training_evaluation(toy, trained, tmp_path)
     assert scores["prior"]["miou@max"] == pytest.approx(logged["prior_miou@max"])
     assert scores["frames"] == 2
     assert "prior IoU@max" in result.output and "divider" in result.output
+
+
+def test_a_v01_checkpoint_still_evaluates_and_predicts(toy, trained, tmp_path):
+    """0.1 kept the network config apart (``model_config``, ``model_name``) and the model fields among the training ones."""
+    saved = checkpoint(trained)
+    cfg = saved.pop("train_config")
+    model = cfg.pop("model")
+    saved["model_config"], saved["model_name"] = model, cfg.pop("model_preset")
+    saved["train_config"] = {"model": saved["model_name"], **cfg, "input_size": model["input_size"],
+                             "normalization": None, "drop_path_rate": model["drop_path_rate"]}
+    old = tmp_path / "v01.pt"
+    torch.save(saved, old)
+    assert checkpoint_config(checkpoint(tmp_path, "v01.pt")) == checkpoint_config(checkpoint(trained))
+    runs = {name: CliRunner().invoke(eval_main, ["--data", str(toy), "--checkpoint", str(path), "--split", "mini_val",
+                                                 "--json", str(tmp_path / f"{name}.json"), "--device", "cpu"])
+            for name, path in (("old", old), ("new", trained / "last.pt"))}
+    assert all(run.exit_code == 0 for run in runs.values()), runs["old"].output
+    scores = {name: json.loads((tmp_path / f"{name}.json").read_text()) for name in runs}
+    assert scores["old"]["iou@max"] == scores["new"]["iou@max"]
+    picture = tmp_path / "bev.png"
+    drawn = CliRunner().invoke(predict_main, ["--checkpoint", str(old), "--data", str(toy), "--split", "mini_val",
+                                              "--index", "0", "--out", str(picture), "--device", "cpu"])
+    assert drawn.exit_code == 0 and picture.exists(), drawn.output
 
 
 def test_predict_command_draws_prediction_and_truth(toy, trained, tmp_path):

@@ -1,7 +1,17 @@
-"""Selective-scan engines behind `onebev_model.selective_scan.selective_scan_fn`.
+"""Selective scan (the S6 recurrence of Mamba/VMamba) with mamba-ssm's `selective_scan_fn` interface.
 
-Every engine implements the same core recurrence on already prepared tensors (delta after bias and
-softplus, everything in one float dtype), per batch b, channel d, state index n and step t:
+Backends, chosen per call from the tensors' device (`scan_backend` says which one a device gets;
+`backend=` forces one and fails loudly if it cannot run there):
+- ``"numba"`` (CPU default): multithreaded numba kernels, forward and backward (`scan.numba_cpu`).
+- ``"mamba_ssm"`` (CUDA default when `mamba_ssm` imports): mamba-ssm's CUDA kernel, same semantics.
+- ``"torch"`` (any other device, e.g. CUDA without mamba-ssm): two-level chunked scan (`scan.chunked`).
+numba and torch share one autograd Function whose backward recomputes the states from chunk-entry
+states, so memory stays O(inputs + outputs) whatever L is. All of them compute in float32 (float64
+when u is float64, which lets gradcheck run) and return u's dtype.
+
+Every engine (`scan.numba_cpu`, `scan.chunked`) implements the same core recurrence on already
+prepared tensors (delta after bias and softplus, everything in one float dtype), per batch b,
+channel d, state index n and step t:
 
     h_t = exp(delta_t * A) * h_{t-1} + delta_t * B_t * u_t,   h_0 = 0
     y_t = sum_n C_t * h_t
@@ -12,3 +22,153 @@ as a pair ``forward(u, delta, A, B, C, chunk) -> (y, h_entry)`` and
 saved between forward and backward besides the inputs, so memory does not grow with the number of
 steps. Shapes: u, delta (batch, dim, L); A (dim, N); B, C (batch, groups, N, L).
 """
+from __future__ import annotations
+
+import functools
+import math
+from typing import Callable, Literal, NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from onebev_model.scan import chunked, numba_cpu
+from onebev_model.scan.reference import selective_scan_reference
+
+__all__ = ["selective_scan_fn", "selective_scan_reference", "scan_backend", "default_chunk_size"]
+
+Backend = Literal["auto", "numba", "torch", "mamba_ssm"]
+
+
+class _Kernels(NamedTuple):
+    forward: Callable[..., tuple[Tensor, Tensor]]
+    backward: Callable[..., tuple[Tensor, ...]]
+
+
+_KERNELS = {
+    "numba": _Kernels(numba_cpu.forward, numba_cpu.backward),
+    "torch": _Kernels(chunked.forward, chunked.backward),
+}
+
+
+@functools.lru_cache(maxsize=1)
+def _mamba_selective_scan() -> Callable[..., Tensor] | None:
+    """mamba-ssm's CUDA `selective_scan_fn`, or None when it is not installed."""
+    try:
+        from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as mamba_fn
+    except (ImportError, OSError):  # not installed, or its CUDA extension does not load
+        return None
+    return mamba_fn
+
+
+def scan_backend(device: torch.device | str) -> str:
+    """Backend `selective_scan_fn(backend="auto")` uses for tensors on `device`."""
+    device = torch.device(device)
+    if device.type == "cpu":
+        return "numba"
+    if device.type == "cuda" and _mamba_selective_scan() is not None:
+        return "mamba_ssm"
+    return "torch"
+
+
+def default_chunk_size(length: int) -> int:
+    """Chunk of ~sqrt(L) steps: balances the T in-chunk steps against the L/T carry steps."""
+    return max(1, math.isqrt(max(length - 1, 0)) + 1)
+
+
+class _CoreScan(torch.autograd.Function):
+    """y_t = sum_n C_t h_t with h_t = exp(delta_t A) h_{t-1} + delta_t B_t u_t; saves chunk-entry states only."""
+
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, chunk: int, kernels: _Kernels):
+        y, h_entry = kernels.forward(u, delta, A, B, C, chunk)
+        ctx.save_for_backward(u, delta, A, B, C, h_entry)
+        ctx.chunk, ctx.kernels = chunk, kernels
+        return y
+
+    @staticmethod
+    def backward(ctx, gy):
+        grads = ctx.kernels.backward(gy, *ctx.saved_tensors, ctx.chunk)
+        return (*grads, None, None)
+
+
+def selective_scan_fn(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    delta_bias: Tensor | None = None,
+    delta_softplus: bool = False,
+    *,
+    chunk_size: int | None = None,
+    backend: Backend = "auto",
+) -> Tensor:
+    """Selective scan y (batch, dim, L) in u's dtype, differentiable in every tensor argument.
+
+    u, delta, z: (batch, dim, L); A: (dim, N), real (negative in practice, A = -exp(A_logs));
+    B, C: (batch, groups, N, L) varying along L, channel d using group d // (dim // groups), or
+    (batch, N, L) for one group (mamba-ssm's constant (dim, N) B/C is not supported); D, delta_bias: (dim,).
+        delta' = softplus(delta + delta_bias) if delta_softplus else delta + delta_bias
+        h_t = exp(delta'_t A) h_{t-1} + delta'_t B_t u_t,  h_0 = 0
+        y_t = sum_n C_t h_t + D u_t;  y *= silu(z) if z is given
+    chunk_size: steps per chunk of the recomputing backward (default ~sqrt(L)); ignored by mamba_ssm.
+    """
+    _check_shapes(u, delta, A, B, C, D, z, delta_bias)
+    chosen = scan_backend(u.device) if backend == "auto" else backend
+    _check_backend(chosen, u.device)
+    if chosen == "mamba_ssm":
+        return _mamba_selective_scan()(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    dtype = torch.float64 if u.dtype == torch.float64 else torch.float32
+    u_, delta_, A_, B_, C_ = (x.to(dtype) for x in (u, delta, A, B, C))
+    if B_.dim() == 3:
+        B_, C_ = B_.unsqueeze(1), C_.unsqueeze(1)
+    if delta_bias is not None:
+        delta_ = delta_ + delta_bias.to(dtype)[:, None]
+    if delta_softplus:
+        delta_ = F.softplus(delta_)
+    chunk = default_chunk_size(u.shape[2]) if chunk_size is None else chunk_size
+    if not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"selective_scan_fn: chunk_size must be a positive int, got {chunk_size!r}")
+    y = _CoreScan.apply(u_, delta_, A_, B_, C_, chunk, _KERNELS[chosen])
+    if D is not None:
+        y = torch.addcmul(y, D.to(dtype)[:, None], u_)
+    if z is not None:
+        y = y * F.silu(z.to(dtype))
+    return y.to(u.dtype)
+
+
+def _check_backend(backend: str, device: torch.device) -> None:
+    if backend not in _KERNELS and backend != "mamba_ssm":
+        raise ValueError(f"selective_scan_fn: unknown backend {backend!r} (auto, numba, torch, mamba_ssm)")
+    if backend == "numba" and device.type != "cpu":
+        raise ValueError(f"selective_scan_fn: backend 'numba' needs CPU tensors, got {device}")
+    if backend == "mamba_ssm" and (device.type != "cuda" or _mamba_selective_scan() is None):
+        raise ValueError(f"selective_scan_fn: backend 'mamba_ssm' needs mamba_ssm installed and CUDA tensors, got {device}")
+
+
+def _check_shapes(u, delta, A, B, C, D, z, delta_bias) -> None:
+    """Raise ValueError naming the first argument whose shape does not fit u (batch, dim, L)."""
+    if u.dim() != 3 or u.shape[2] < 1:
+        raise ValueError(f"selective_scan_fn: u must be (batch, dim, L) with L >= 1, got {tuple(u.shape)}")
+    batch, dim, length = u.shape
+    if A.dim() != 2 or A.shape[0] != dim or A.is_complex():
+        raise ValueError(f"selective_scan_fn: A must be real (dim={dim}, N), got {tuple(A.shape)}")
+    n_state = A.shape[1]
+    expected = {"delta": (delta, (batch, dim, length)), "z": (z, (batch, dim, length)),
+                "D": (D, (dim,)), "delta_bias": (delta_bias, (dim,))}
+    for name, (tensor, shape) in expected.items():
+        if tensor is not None and tuple(tensor.shape) != shape:
+            raise ValueError(f"selective_scan_fn: {name} must be {shape}, got {tuple(tensor.shape)}")
+    for name, tensor in (("B", B), ("C", C)):
+        grouped = tuple(tensor.shape) if tensor.dim() == 4 else (batch, 1, *tensor.shape[1:])
+        if (tensor.dim() not in (3, 4) or grouped[0] != batch or grouped[2:] != (n_state, length)
+                or dim % grouped[1] != 0):
+            raise ValueError(
+                f"selective_scan_fn: {name} must be (batch={batch}, groups dividing dim={dim}, N={n_state}, "
+                f"L={length}) or (batch, N, L), got {tuple(tensor.shape)}"
+            )
+    if B.shape != C.shape:
+        raise ValueError(f"selective_scan_fn: B and C must have the same shape, got {tuple(B.shape)} and {tuple(C.shape)}")

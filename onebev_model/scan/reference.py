@@ -21,7 +21,7 @@ def selective_scan_reference(
     delta_bias: Tensor | None = None,
     delta_softplus: bool = False,
 ) -> Tensor:
-    """Same arguments and result as `onebev_model.selective_scan.selective_scan_fn`, step by step.
+    """Same arguments and result as `onebev_model.scan.selective_scan_fn`, step by step.
 
     Deliberately independent of the fast path (it repeats the small bias/softplus/D/z wrapper) so
     that comparing the two also checks that wrapper.

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from onebev_model import build_model, load_pretrained_backbone
-from onebev_model.checkpoint import CheckpointError
+from onebev_model.pretrained import CheckpointError
 
 DIMS, DEPTHS, N_STATE = (96, 192, 384, 768), (2, 2, 9, 2), 16
 

@@ -101,7 +101,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
 _restricted_pickle = types.SimpleNamespace(
     Unpickler=_RestrictedUnpickler,
     load=lambda file, **kwargs: _RestrictedUnpickler(file, **kwargs).load(),
-    __name__="onebev_model.checkpoint._restricted_pickle",
+    __name__="onebev_model.pretrained._restricted_pickle",
 )
 
 

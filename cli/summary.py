@@ -1,0 +1,15 @@
+"""``onebev-summary``: parameters per component of a model preset."""
+
+from __future__ import annotations
+
+import click
+
+from onebev_model.model_config import list_presets
+from onebev_model.summary import format_table, preset_parameter_table
+
+
+@click.command()
+@click.argument("preset", type=click.Choice(list_presets()))
+def main(preset: str) -> None:
+    """Print the parameter count of each component of the model PRESET and the total."""
+    click.echo(format_table(preset_parameter_table(preset)))
