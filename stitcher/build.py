@@ -303,10 +303,12 @@ class _Worker:
     aborted: Callable[[], bool] | None = None
 
     def frame(self, frame: FrameRef) -> tuple[bytes, np.ndarray]:
-        """One frame's encoded panorama and BEV label."""
-        images = [decode_image(path) for path in frame.image_paths]
-        table = get_lookup_table(frame.rig, self.options.geometry, cache_dir=self.options.cache_dir)
-        pano = encode_panorama(table.stitch(images), self.options.codec, self.options.quality)
+        """One frame's encoded panorama (stitched here unless the source has it encoded) and BEV label."""
+        pano = self.source.panorama(frame)
+        if pano is None:
+            images = [decode_image(path) for path in frame.image_paths]
+            table = get_lookup_table(frame.rig, self.options.geometry, cache_dir=self.options.cache_dir)
+            pano = encode_panorama(table.stitch(images), self.options.codec, self.options.quality)
         return pano, self.source.labels(frame)
 
     def shard(self, shard: ShardPlan) -> Receipt:
@@ -375,7 +377,8 @@ def _distinct_rigs(shards: Iterable[ShardPlan]) -> list[Rig]:
     rigs = {}
     for shard in shards:
         for frame in shard.frames:
-            rigs.setdefault(frame.rig.fingerprint(), frame.rig)
+            if frame.rig is not None:
+                rigs.setdefault(frame.rig.fingerprint(), frame.rig)
     return list(rigs.values())
 
 

@@ -13,13 +13,10 @@ import numpy as np
 
 from stitcher.errors import DataError
 from stitcher.inputs import read_bytes
+from stitcher.jpeg import SOI, require_end_marker
 
 CODECS = ("jpeg", "png")
 _EXTENSIONS = {"jpeg": ".jpg", "png": ".png"}
-# JPEG start/end-of-image markers: libjpeg silently pads a truncated stream with grey, so a missing
-# end marker near the end of the file is checked here (a little trailing data after it is tolerated).
-_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
-_JPEG_TAIL = 4096
 _PNG_DEFAULT_LEVEL = 3
 
 
@@ -31,8 +28,8 @@ def decode_image_bytes(data: bytes, name: str) -> np.ndarray:
     """
     if not data:
         raise DataError(f"{name}: empty image file")
-    if data[:2] == _JPEG_SOI and _JPEG_EOI not in data[-_JPEG_TAIL:]:
-        raise DataError(f"{name}: truncated JPEG (no end-of-image marker)")
+    if data[:2] == SOI:
+        require_end_marker(data, name)
     image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise DataError(f"{name}: not a readable image")

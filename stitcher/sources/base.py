@@ -26,8 +26,9 @@ class FrameRef:
         frame_id: nuScenes sample token or DeepAccident ``<scenario_type>-<scenario>_<NNN>``.
         scene: scene name or scenario.
         timestamp: microseconds (nuScenes) or frame number (DeepAccident).
-        image_paths: six absolute image paths in C1..C6 order.
-        rig: the calibrated rig these images were taken with.
+        image_paths: six absolute image paths in C1..C6 order (or the one stitched panorama of a
+            source whose :meth:`DataSource.panorama` returns it encoded).
+        rig: the calibrated rig these images were taken with; None when there is nothing to stitch.
         label_key: what the source needs to make this frame's BEV label (source-specific, picklable).
     """
 
@@ -36,7 +37,7 @@ class FrameRef:
     scene: str
     timestamp: int
     image_paths: tuple[str, ...]
-    rig: Rig
+    rig: Rig | None
     label_key: Any
 
 
@@ -63,6 +64,13 @@ class DataSource(ABC):
     @abstractmethod
     def plan(self, splits: Sequence[str], limit: int | None = None) -> dict[str, list[FrameRef]]:
         """Every frame of each split in scene and time order (first ``limit`` per split)."""
+
+    def panorama(self, frame: FrameRef) -> bytes | None:
+        """The frame's panorama already encoded (a release of stitched panoramas), or None: stitch its images.
+
+        Bytes returned here go into the shard unchanged. Raises ``BadFrameError`` for a corrupt panorama.
+        """
+        return None
 
     @abstractmethod
     def labels(self, frame: FrameRef) -> np.ndarray:

@@ -27,7 +27,8 @@ from stitcher.camera import Rig
 from stitcher.classes import DEEPACCIDENT_CAMERAS, DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
 from stitcher.codec import decode_image
 from stitcher.errors import BadFrameError, CalibrationError, DataError
-from stitcher.sources.base import BevGrid, DataSource, FrameRef
+from stitcher.sources.base import DataSource, FrameRef
+from stitcher.sources.grids import DEEPACCIDENT_BEV
 from stitcher.sources.deepaccident_rig import RIG_CONVENTIONS, read_calib
 
 SPLIT_FILES = {"train": "train.txt", "val": "val.txt", "test": "test.txt",
@@ -36,8 +37,6 @@ DEFAULT_SPLITS = ("train", "val")
 AGENT = "ego_vehicle"  # OneBEV uses the ego vehicle's frames only, not the other four agents
 IMAGE_SUFFIX = ".jpg"
 BEV_SIZE = 200
-# The raw 1200 px BEV image spans 120 m; the 10%..90% crop keeps 96 m, 0.48 m per output pixel.
-DEEPACCIDENT_BEV = BevGrid(size=(BEV_SIZE, BEV_SIZE), resolution_m=0.48, range_m=(-48.0, 48.0, -48.0, 48.0))
 # Class index of every uint8 tag value, or len(classes) for the tags that are not kept.
 _TAG_TO_CLASS = np.full(256, len(DEEPACCIDENT_TAGS), dtype=np.uint8)
 _TAG_TO_CLASS[list(DEEPACCIDENT_TAGS)] = np.arange(len(DEEPACCIDENT_TAGS))

@@ -25,7 +25,8 @@ from pyquaternion import Quaternion
 from stitcher.camera import Rig
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
 from stitcher.errors import DataError
-from stitcher.sources.base import BevGrid, DataSource, FrameRef
+from stitcher.sources.base import DataSource, FrameRef
+from stitcher.sources.grids import NUSCENES_BEV
 from stitcher.sources.nuscenes_map import rasterizer_for
 
 # Splits each release holds (DESIGN.md section 4 names only these five).
@@ -39,7 +40,6 @@ TABLES = (
     "log", "scene", "sample", "sample_data", "sample_annotation", "map",
 )
 LIDAR_CHANNEL = "LIDAR_TOP"
-NUSCENES_BEV = BevGrid(size=(200, 200), resolution_m=0.5, range_m=(-50.0, 50.0, -50.0, 50.0))
 
 
 def _pose_matrix(record: Mapping[str, Any]) -> np.ndarray:
