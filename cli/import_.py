@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import click
 
 from cli.build import _build
 from stitcher.build import Part
+from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
+from stitcher.errors import OneBevError
 from stitcher.sources.release import LAYOUTS
 
 # The authors' stitcher is the paper geometry, written by cv2.imwrite at its default JPEG quality.
@@ -44,3 +47,50 @@ def dataset(root: Path, out: Path, dataset: str | None, splits: str | None, work
     _build(source, out=out, splits=splits, workers=workers, shard_size=shard_size, geometry=RELEASE_GEOMETRY,
            codec=RELEASE_CODEC, quality=RELEASE_QUALITY, limit=limit, skip_bad=skip_bad, part=Part(),
            cache_dir=None, manifest_only=False)
+
+
+# Model preset -> (training preset, dataset, classes) of the authors' two trained networks.
+CHECKPOINT_PRESETS = {
+    "onebev-nuscenes": ("nuscenes-360", "nuscenes-360", NUSCENES_CLASSES),
+    "onebev-deepaccident": ("deepaccident-360", "deepaccident-360", DEEPACCIDENT_CLASSES),
+}
+
+
+@main.command("checkpoint")
+@click.argument("source", type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--out", "target", required=True, type=click.Path(path_type=Path, dir_okay=False),
+              help="Checkpoint to write (DST.pt), for onebev-eval / onebev-predict --checkpoint.")
+@click.option("--preset", type=click.Choice(list(CHECKPOINT_PRESETS)), default=None,
+              help="Network of the weights [default: from the head's class count, 6 or 17].")
+def checkpoint(source: Path, target: Path, preset: str | None) -> None:
+    """An authors' trained checkpoint (SOURCE.pth, mmengine) -> our checkpoint, every tensor mapped and checked.
+
+    No code from the file runs: mmengine/numpy objects are read as inert stand-ins, anything else is refused.
+    """
+    from onebev_model.authors_checkpoint import import_authors_checkpoint, read_authors_checkpoint
+
+    try:
+        if preset is None:
+            preset = _preset_of(read_authors_checkpoint(source).state_dict, source)
+        training, dataset, classes = CHECKPOINT_PRESETS[preset]
+        report = import_authors_checkpoint(source, target, training_preset=training, dataset=dataset,
+                                           classes=classes)
+    except OneBevError as error:
+        raise click.ClickException(str(error)) from None
+    meta = ", ".join(f"{k} {v}" for k, v in report.checkpoint.meta.items() if k in ("epoch", "iter"))
+    click.echo(f"{source}: {report.tensors} tensors ({report.parameters:,} parameters) of {report.model_preset}"
+               + (f", {meta}" if meta else ""))
+    if report.checkpoint.unused_entries:
+        click.echo(f"not imported: {', '.join(report.checkpoint.unused_entries)}")
+    click.echo(f"wrote {target} (normalization reference, {dataset}: {len(classes)} classes)")
+
+
+def _preset_of(state: dict, source: Path) -> str:
+    """The preset whose class count the head's last layer (the classifier, ``head.layer.N``) outputs."""
+    layers = [int(m[1]) for key in state if (m := re.fullmatch(r"head\.layer\.(\d+)\.weight", key))]
+    classes = state[f"head.layer.{max(layers)}.weight"].shape[0] if layers else None
+    by_classes = {len(names): preset for preset, (_, _, names) in CHECKPOINT_PRESETS.items()}
+    if classes not in by_classes:
+        raise OneBevError(f"{source}: cannot tell the preset from the head (its last layer has {classes} "
+                          f"outputs); give --preset ({', '.join(CHECKPOINT_PRESETS)})")
+    return by_classes[classes]

@@ -1,0 +1,205 @@
+"""The OneBEV authors' trained checkpoints (mmengine files) converted, strictly, into our checkpoint format.
+
+Their file is a ``torch.save``d dict: ``meta`` (objects of mmengine and numpy classes), ``state_dict``
+(keys named after their modules under ``backbone.``, ``neck.``, ``view_trans.`` and ``head.``), and
+possibly ``optimizer``, ``message_hub`` and ``param_schedulers``. It is read with
+:mod:`onebev_model.safe_torch_load`: mmengine/numpy objects become inert stand-ins, any other global
+is refused before anything of the file runs. Every key of their state dict must map onto one of ours
+with the same shape and every one of ours must be covered; otherwise nothing is written and the error
+lists the keys by name. The network is the same computation as theirs, so the weights are used as they
+are, with the input normalisation they were trained with (``reference``).
+
+Name correspondence (theirs -> ours), from their module definitions (VMamba ``Backbone_VSSM``,
+``NeckOneBEV``, ``ProcessorOneBEV`` with ``MambaViewTransformation``, ``HeadOneBEV``):
+``patch_embed.0/.2`` -> ``patch_embed.proj/.norm``; ``blocks.j.op`` -> ``blocks.j.ss2d``; ``outnormI`` ->
+``out_norms.I``; ``neck.linear_cK`` -> ``neck.proj`` of backbone level K-1; ``neck.linear_fuse`` ->
+``neck.fuse``; ``view_trans.mvt.layers.L.vssm.layers.0.blocks`` -> ``view_transform.layers.L.vssm.blocks``;
+``head.layer.N`` (conv, BN, ReLU triples, then the classifier) -> ``head.B.0/1`` and the last ``head.B``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from onebev_model import ModelConfig, OneBEV, build_model
+from onebev_model.checkpointing import save_atomic
+from onebev_model.safe_torch_load import ForbiddenGlobal, restricted_torch_load
+from onebev_model.train_config import resolve
+from stitcher.errors import OneBevError
+
+# Packages whose objects an mmengine checkpoint keeps beside the weights; none of them runs here.
+INERT_PACKAGES = ("mmengine", "mmcv", "mmseg", "mmdet", "numpy", "onebev")
+NORMALIZATION = "reference"  # the authors' preprocessor: (x - mean) / std on 0..255 pixels
+STATE_ENTRY = "state_dict"
+_META_FIELDS = ("epoch", "iter", "seed", "mmengine_version", "experiment_name", "time")
+_LISTED_KEYS = 12
+
+
+class AuthorsCheckpointError(OneBevError, ValueError):
+    """The file cannot be read safely or does not fit the model; the message names the file and the keys."""
+
+
+Rename = Callable[[re.Match[str]], str | None]
+
+
+def _rules(config: ModelConfig) -> list[tuple[re.Pattern[str], Rename]]:
+    """(pattern, our key for a match or None) for each family of the authors' keys."""
+    levels = sorted(config.neck_levels)
+    classifier = len(config.head_channels) * 3  # head.layer index of the 1x1 classifier
+    blocks = r"layers\.(\d+)\.blocks\.(\d+)"
+    mvt = r"view_trans\.mvt\.layers\.(\d+)\.vssm"
+
+    def neck(match: re.Match[str]) -> str | None:
+        level = int(match[1]) - 1  # linear_c2 reads backbone level 1 (stride 8)
+        return f"neck.proj.{levels.index(level)}.{match[2]}" if level in levels else None
+
+    def head(match: re.Match[str]) -> str | None:
+        index = int(match[1])
+        if index == classifier:
+            return f"head.{len(config.head_channels)}.{match[2]}"
+        block, position = divmod(index, 3)
+        return f"head.{block}.{position}.{match[2]}" if index < classifier and position < 2 else None
+
+    table: list[tuple[str, str | Rename]] = [
+        (r"backbone\.patch_embed\.0\.(.+)", r"backbone.patch_embed.proj.\1"),
+        (r"backbone\.patch_embed\.2\.(.+)", r"backbone.patch_embed.norm.\1"),
+        (rf"backbone\.{blocks}\.op\.(.+)", r"backbone.layers.\1.blocks.\2.ss2d.\3"),
+        (rf"backbone\.{blocks}\.norm\.(.+)", r"backbone.layers.\1.blocks.\2.norm.\3"),
+        (r"backbone\.layers\.(\d+)\.downsample\.(.+)", r"backbone.layers.\1.downsample.\2"),
+        (r"backbone\.outnorm(\d+)\.(.+)", r"backbone.out_norms.\1.\2"),
+        (r"neck\.linear_c(\d+)\.(.+)", neck),
+        (r"neck\.linear_fuse\.(.+)", r"neck.fuse.\1"),
+        (r"view_trans\.bev_embedding\.(.+)", r"view_transform.bev_embedding.\1"),
+        (r"view_trans\.mvt\.layers\.(\d+)\.sampling\.(.+)", r"view_transform.layers.\1.sampling.\2"),
+        (rf"{mvt}\.patch_embed\.0\.(.+)", r"view_transform.layers.\1.vssm.patch_embed.proj.\2"),
+        (rf"{mvt}\.patch_embed\.2\.(.+)", r"view_transform.layers.\1.vssm.patch_embed.norm.\2"),
+        (rf"{mvt}\.layers\.0\.blocks\.(\d+)\.op\.(.+)", r"view_transform.layers.\1.vssm.blocks.\2.ss2d.\3"),
+        (rf"{mvt}\.layers\.0\.blocks\.(\d+)\.norm\.(.+)", r"view_transform.layers.\1.vssm.blocks.\2.norm.\3"),
+        (r"head\.layer\.(\d+)\.(.+)", head),
+    ]
+    return [(re.compile(pattern), rename if callable(rename) else (lambda m, r=rename: m.expand(r)))
+            for pattern, rename in table]
+
+
+def our_key(key: str, rules: list[tuple[re.Pattern[str], Rename]]) -> str | None:
+    """Our name of one of the authors' state-dict keys, or None if it has none."""
+    for pattern, rename in rules:
+        match = pattern.fullmatch(key)
+        if match:
+            return rename(match)
+    return None
+
+
+def _listing(label: str, keys: Sequence[str]) -> str:
+    shown = ", ".join(keys[:_LISTED_KEYS])
+    more = f" (+{len(keys) - _LISTED_KEYS} more)" if len(keys) > _LISTED_KEYS else ""
+    return f"{len(keys)} {label}: {shown}{more}"
+
+
+def convert_state_dict(theirs: dict[str, torch.Tensor], config: ModelConfig, name: str) -> dict[str, torch.Tensor]:
+    """Their state dict under our names, checked one to one against ``config``'s network.
+
+    Raises:
+        AuthorsCheckpointError: naming ``name`` (the file) and listing unknown keys, missing keys and
+            shape mismatches, in one line.
+    """
+    with torch.device("meta"):  # shapes only: no memory, no initialisation cost
+        target = {key: tensor.shape for key, tensor in OneBEV(config).state_dict().items()}
+    rules = _rules(config)
+    mapped = {key: our_key(key, rules) for key in theirs}
+    unknown = sorted(key for key, ours in mapped.items() if ours not in target)
+    covered = {ours for ours in mapped.values() if ours in target}
+    missing = sorted(key for key in target if key not in covered)
+    mismatched = sorted(f"{key} {tuple(theirs[key].shape)} != {tuple(target[ours])}" for key, ours in mapped.items()
+                        if ours in target and theirs[key].shape != target[ours])
+    problems = [_listing(label, keys) for label, keys in
+                (("unknown keys", unknown), ("missing keys", missing), ("shape mismatches", mismatched)) if keys]
+    if problems:
+        raise AuthorsCheckpointError(f"{name}: does not fit the model: {'; '.join(problems)}")
+    return {mapped[key]: tensor.detach().clone() for key, tensor in theirs.items()}
+
+
+@dataclass(frozen=True)
+class AuthorsCheckpoint:
+    """What an authors' file holds: the state dict, plain facts from ``meta``, and what was not used."""
+
+    state_dict: dict[str, torch.Tensor]
+    meta: dict[str, Any]
+    unused_entries: tuple[str, ...]
+    stand_ins: tuple[str, ...]
+    sha256: str
+
+
+def read_authors_checkpoint(path: str | PathLike[str]) -> AuthorsCheckpoint:
+    """Read an authors' mmengine checkpoint without running any of its code.
+
+    Raises:
+        AuthorsCheckpointError: naming the file: missing, not a torch file, a pickle that names a global
+            that could run code (refused before it is imported), or no ``state_dict`` of tensors.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise AuthorsCheckpointError(f"{path}: no such checkpoint file")
+    try:
+        content, stand_ins = restricted_torch_load(path, INERT_PACKAGES)
+    except ForbiddenGlobal as error:
+        raise AuthorsCheckpointError(f"{path}: refused, the pickle {error}; nothing of it was run") from None
+    except Exception as error:  # noqa: BLE001 - a damaged or foreign file fails with almost any exception type
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise AuthorsCheckpointError(f"{path}: not a readable torch checkpoint ({reason})") from None
+    state = content.get(STATE_ENTRY) if isinstance(content, dict) else None
+    if not isinstance(state, dict) or not state or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        found = ", ".join(map(str, content)) if isinstance(content, dict) else type(content).__name__
+        raise AuthorsCheckpointError(f"{path}: holds no '{STATE_ENTRY}' of tensors (found: {found or 'nothing'})")
+    meta = content.get("meta")
+    facts = {k: meta[k] for k in _META_FIELDS if isinstance(meta, dict) and isinstance(meta.get(k), (int, str))}
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return AuthorsCheckpoint(state_dict=state, meta=facts, stand_ins=stand_ins, sha256=digest,
+                             unused_entries=tuple(str(k) for k in content if k not in (STATE_ENTRY, "meta")))
+
+
+@dataclass(frozen=True)
+class ImportReport:
+    """What :func:`import_authors_checkpoint` wrote."""
+
+    tensors: int
+    parameters: int
+    model_preset: str
+    checkpoint: AuthorsCheckpoint
+
+
+def import_authors_checkpoint(source: str | PathLike[str], target: str | PathLike[str], *, training_preset: str,
+                              dataset: str, classes: Sequence[str]) -> ImportReport:
+    """Convert ``source`` into an onebev checkpoint at ``target`` that onebev-eval and onebev-predict read.
+
+    Args:
+        training_preset: the training preset whose network the weights are for (``nuscenes-360``, ...);
+            the checkpoint records it with ``normalization = reference`` and ``len(classes)`` classes.
+        dataset: the dataset name recorded (``nuscenes-360`` or ``deepaccident-360``).
+        classes: the class names, in the order of the head's output channels.
+
+    Raises:
+        AuthorsCheckpointError: see :func:`read_authors_checkpoint` and :func:`convert_state_dict`;
+            ``target`` is then not written.
+    """
+    authors = read_authors_checkpoint(source)
+    train_config = resolve(training_preset, {"normalization": NORMALIZATION})
+    with torch.device("meta"):
+        network = build_model(train_config.model, num_classes=len(classes), **train_config.model_overrides())
+    state = convert_state_dict(authors.state_dict, network.config, str(source))
+    save_atomic({
+        "model": state, "model_name": train_config.model, "model_config": asdict(network.config),
+        "train_config": train_config.to_dict(), "classes": list(classes), "dataset": dataset,
+        "imported_from": {"file": str(source), "sha256": authors.sha256, "meta": authors.meta,
+                          "unused_entries": list(authors.unused_entries)},
+    }, Path(target))
+    return ImportReport(tensors=len(state), parameters=sum(p.numel() for p in network.parameters()),
+                        model_preset=train_config.model, checkpoint=authors)
