@@ -22,17 +22,17 @@ from __future__ import annotations
 import hashlib
 import re
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from onebev_model import ModelConfig, OneBEV, build_model
+from onebev_model import ModelConfig, OneBEV
 from onebev_model.checkpointing import save_atomic
 from onebev_model.safe_torch_load import ForbiddenGlobal, restricted_torch_load
-from onebev_model.train_config import resolve
+from onebev_model.training_config import resolve
 from stitcher.errors import OneBevError
 
 # Packages whose objects an mmengine checkpoint keeps beside the weights; none of them runs here.
@@ -102,6 +102,11 @@ def _listing(label: str, keys: Sequence[str]) -> str:
     shown = ", ".join(keys[:_LISTED_KEYS])
     more = f" (+{len(keys) - _LISTED_KEYS} more)" if len(keys) > _LISTED_KEYS else ""
     return f"{len(keys)} {label}: {shown}{more}"
+
+
+def _parameter_names(config: ModelConfig) -> set[str]:
+    with torch.device("meta"):
+        return {name for name, _ in OneBEV(config).named_parameters()}
 
 
 def convert_state_dict(theirs: dict[str, torch.Tensor], config: ModelConfig, name: str) -> dict[str, torch.Tensor]:
@@ -191,15 +196,13 @@ def import_authors_checkpoint(source: str | PathLike[str], target: str | PathLik
             ``target`` is then not written.
     """
     authors = read_authors_checkpoint(source)
-    train_config = resolve(training_preset, {"normalization": NORMALIZATION})
-    with torch.device("meta"):
-        network = build_model(train_config.model, num_classes=len(classes), **train_config.model_overrides())
-    state = convert_state_dict(authors.state_dict, network.config, str(source))
+    train_config = resolve(training_preset, {"normalization": NORMALIZATION}).for_classes(len(classes))
+    state = convert_state_dict(authors.state_dict, train_config.model, str(source))
     save_atomic({
-        "model": state, "model_name": train_config.model, "model_config": asdict(network.config),
-        "train_config": train_config.to_dict(), "classes": list(classes), "dataset": dataset,
+        "model": state, "train_config": train_config.to_dict(), "classes": list(classes), "dataset": dataset,
         "imported_from": {"file": str(source), "sha256": authors.sha256, "meta": authors.meta,
                           "unused_entries": list(authors.unused_entries)},
     }, Path(target))
-    return ImportReport(tensors=len(state), parameters=sum(p.numel() for p in network.parameters()),
-                        model_preset=train_config.model, checkpoint=authors)
+    parameters = sum(t.numel() for k, t in state.items() if k in _parameter_names(train_config.model))
+    return ImportReport(tensors=len(state), parameters=parameters, model_preset=train_config.model_preset,
+                        checkpoint=authors)

@@ -28,7 +28,7 @@ from cli.import_ import main
 from cli.predict import main as predict_main
 from onebev_model import build_model
 from onebev_model.authors_checkpoint import AuthorsCheckpointError, convert_state_dict, import_authors_checkpoint
-from onebev_model.checkpointing import load_checkpoint, rebuild_model
+from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
 from stitcher.classes import NUSCENES_CLASSES
 
 
@@ -119,7 +119,7 @@ def test_round_trip_gives_back_every_tensor_and_evaluates(tiny, tmp_path):
     assert set(report.checkpoint.unused_entries) == {"message_hub", "optimizer", "param_schedulers"}
     assert "mmengine.logging.history_buffer.HistoryBuffer" in report.checkpoint.stand_ins
     saved = load_checkpoint(target)  # torch's weights-only loader: nothing foreign was carried over
-    assert saved["model_config"]["normalization"] == "reference"
+    assert checkpoint_config(saved).model.normalization == "reference"
     assert saved["classes"] == list(NUSCENES_CLASSES) and saved["dataset"] == "nuscenes-360"
     rebuilt = rebuild_model(saved).state_dict()
     original = tiny.state_dict()
@@ -168,7 +168,8 @@ def test_command_imports_a_full_size_checkpoint(tmp_path):
     assert result.exit_code == 0, result.output
     assert "395 tensors (31,029,686 parameters) of onebev-nuscenes, epoch 50" in result.output
     saved = load_checkpoint(target)
-    assert saved["model_name"] == "onebev-nuscenes" and saved["model_config"]["normalization"] == "reference"
+    config = checkpoint_config(saved)
+    assert config.model_preset == "onebev-nuscenes" and config.model.normalization == "reference"
     assert saved["model"].keys() == weights.keys()
     for key, tensor in weights.items():
         assert torch.equal(saved["model"][key], tensor), key
