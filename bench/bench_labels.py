@@ -3,9 +3,11 @@
 A synthetic city grid (blocks, two-lane roads, walkways, crossings with stop lines, car parks with
 holes, driveways, road and lane dividers; >= 5,000 polygons) is written as a map-expansion JSON; the
 same random lidar poses are labelled by MapRasterizer and by the plain (MultiLineString-fixed) devkit
-in this process, the masks are asserted identical, and ms per frame are printed. Then shards of those
-labels with 1.5 MB panoramas are written and read back (frames/s, MB/s), and the label compression
-options are compared.
+in this process, the masks are asserted identical, and ms per frame are printed. The same frames are
+then labelled with ``--classes map+objects`` (``OBJECT_BOXES`` annotated boxes around each frame, more
+than a busy nuScenes key frame holds) and the extra cost per frame is compared with its 5 ms budget.
+Then shards of those labels with 1.5 MB panoramas are written and read back (frames/s, MB/s), and the
+label compression options are compared.
 
 Run: ``.venv/bin/python bench/bench_labels.py [--quick]``.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import tempfile
 import time
@@ -25,11 +28,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from stitcher import shards  # noqa: E402
 from stitcher.classes import NUSCENES_CLASSES  # noqa: E402
 from stitcher.sources.nuscenes_map import MapRasterizer  # noqa: E402
+from stitcher.sources.nuscenes_objects import rasterize_boxes  # noqa: E402
 from tests.test_nuscenes_map import LOCATION, MapJson, devkit_labels, pose, rect  # noqa: E402
 
 PITCH_M = 60.0  # block + road
 ROAD_HALF_M = 6.0
 TARGET_MS = 20.0
+OBJECT_BOXES = 80
+OBJECT_BUDGET_MS = 5.0
 
 
 def city_map(blocks: int) -> MapJson:
@@ -93,7 +99,34 @@ def bench_map(blocks: int, frames: int, devkit_frames: int, tmp: Path) -> list[n
           f"{devkit[1] / ours[1]:>10.1f}")
     print(f"masks identical on {devkit_frames} frames; target <= {TARGET_MS:.0f} ms/frame (CPU): "
           f"{'met' if ours[1] <= TARGET_MS else 'MISSED'}")
-    return labels
+    return labels, rasterizer, poses
+
+
+def random_boxes(pose: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` frame_boxes rows within 60 m of the lidar: 80 % cars/trucks (1.5-3 x 3.5-12 m), 20 % walkers."""
+    vehicle = rng.random(n) < 0.8
+    width = np.where(vehicle, rng.uniform(1.5, 3.0, n), rng.uniform(0.4, 0.9, n))
+    length = np.where(vehicle, rng.uniform(3.5, 12.0, n), rng.uniform(0.4, 0.9, n))
+    xy = pose[:2, 3] + rng.uniform(-60, 60, (n, 2))
+    return np.column_stack([(~vehicle).astype(float), xy, width, length, rng.uniform(-np.pi, np.pi, n)])
+
+
+def bench_objects(rasterizer: MapRasterizer, poses: list[np.ndarray]) -> None:
+    """ms per frame of the map label alone and with the object channels (the build's two label paths)."""
+    rng = np.random.default_rng(2)
+    boxes = [random_boxes(p, OBJECT_BOXES, rng) for p in poses]
+    _, plain = timed(lambda: [rasterizer.labels(p) for p in poses], len(poses))
+    _, both = timed(lambda: [np.concatenate([rasterizer.labels(p), rasterize_boxes(b, p)])
+                             for p, b in zip(poses, boxes)], len(poses))
+    _, alone = timed(lambda: [rasterize_boxes(b, p) for p, b in zip(poses, boxes)], len(poses))
+    print(f"\n{'labels, ' + str(OBJECT_BOXES) + ' boxes/frame':<28}{'frames':>8}{'wall ms/f':>10}{'CPU ms/f':>10}"
+          f"{'+CPU ms/f':>10}")
+    print(f"{'map (6 classes)':<28}{len(poses):>8}{plain[0]:>10.1f}{plain[1]:>10.1f}{0.0:>10.1f}")
+    print(f"{'map+objects (8 classes)':<28}{len(poses):>8}{both[0]:>10.1f}{both[1]:>10.1f}"
+          f"{both[1] - plain[1]:>10.1f}")
+    print(f"{'object channels alone':<28}{len(poses):>8}{alone[0]:>10.1f}{alone[1]:>10.1f}{alone[1]:>10.1f}")
+    print(f"+CPU ms/f = CPU ms per frame minus the map row's; budget <= {OBJECT_BUDGET_MS:.0f} ms/frame: "
+          f"{'met' if alone[1] <= OBJECT_BUDGET_MS else 'MISSED'} (object channels alone, the steadier number)")
 
 
 def timed(work, frames: int) -> tuple[object, tuple[float, float]]:
@@ -148,9 +181,12 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smaller city and fewer frames")
     args = parser.parse_args()
     blocks, frames, devkit_frames, shard_frames = (18, 20, 3, 50) if args.quick else (20, 100, 10, 200)
+    print(f"load average (1, 5, 15 min) at start: {os.getloadavg()}")
     with tempfile.TemporaryDirectory() as tmp:
-        labels = bench_map(blocks, frames, devkit_frames, Path(tmp))
+        labels, rasterizer, poses = bench_map(blocks, frames, devkit_frames, Path(tmp))
+        bench_objects(rasterizer, poses)
         bench_shards(labels, shard_frames, Path(tmp))
+    print(f"load average (1, 5, 15 min) at end: {os.getloadavg()}")
 
 
 if __name__ == "__main__":

@@ -73,14 +73,25 @@ def main() -> None:
               help="v1.0-trainval, v1.0-mini or v1.0-test.")
 @click.option("--drivable-area", type=click.Choice(["layer", "segments"]), default="layer", show_default=True,
               help="layer: the devkit's drivable_area layer (as released); segments: road_segment + lane (paper).")
+@click.option("--classes", "class_set", type=click.Choice(["map", "map+objects"]), default="map", show_default=True,
+              help="map: the 6 map classes; map+objects: then vehicle and pedestrian from the annotated boxes.")
+@click.option("--min-visibility", type=click.IntRange(1, 4), default=None,
+              help="With map+objects: drop boxes whose nuScenes visibility token is lower "
+                   "(1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 % visible) [default: 1, keep all].")
 @build_options
-def nuscenes(root: Path, version: str, drivable_area: str, **common) -> None:
-    """nuScenes -> nuScenes-360 (6 map classes, the key frames of the chosen splits)."""
+def nuscenes(root: Path, version: str, drivable_area: str, class_set: str, min_visibility: int | None,
+             **common) -> None:
+    """nuScenes -> nuScenes-360 (6 map classes [+ 2 object classes], the key frames of the chosen splits)."""
+    if min_visibility is not None and class_set == "map":
+        raise click.UsageError("--min-visibility needs --classes map+objects")
+
     def source() -> DataSource:
         from stitcher.sources.nuscenes import NuScenesSource  # imports the devkit (~1.5 s)
+        from stitcher.sources.nuscenes_objects import ObjectLabels
 
+        objects = ObjectLabels(min_visibility or 1) if class_set == "map+objects" else None
         click.echo(f"loading nuScenes {version} tables from {root} ...", err=True)
-        return NuScenesSource(root, version, drivable_area=drivable_area)
+        return NuScenesSource(root, version, drivable_area=drivable_area, objects=objects)
 
     _build(source, **common)
 

@@ -15,6 +15,10 @@ NOMINAL_FOV_DEG = (110.0, 70.0, 70.0, 70.0, 70.0, 70.0)  # the paper's per-camer
 NUSCENES_CLASSES = (
     "drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider",
 )
+# --classes map+objects: channels appended after the map classes, each holding the boxes whose category
+# name starts with its prefix (vehicle.* as Lift-Splat-Shoot, so bicycles count and animals do not).
+NUSCENES_OBJECT_PREFIXES = {"vehicle": "vehicle.", "pedestrian": "human.pedestrian."}
+NUSCENES_OBJECT_CLASSES = tuple(NUSCENES_OBJECT_PREFIXES)
 # nuScenes map expansion layers rasterised into each class, per --drivable-area choice.
 NUSCENES_CLASS_LAYERS = {
     "layer": {

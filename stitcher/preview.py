@@ -166,9 +166,7 @@ def _default_style(draw: Callable[..., None]) -> Callable[..., None]:
 def _bev_figure(pano_bgr: np.ndarray | None, panels: list[tuple[str, np.ndarray]], dataset: str,
                 classes: Sequence[str], out_path: str | Path, title: str,
                 range_m: Sequence[float] | None) -> None:
-    colours = palette(dataset)
-    if len(classes) != len(colours):
-        raise OneBevError(f"{len(classes)} class names for the {len(colours)} classes of {dataset}")
+    colours = palette(dataset, classes)
     layout = _Layout(len(panels), pano_bgr is not None)
     fig = Figure(figsize=(layout.width / _DPI, layout.height / _DPI), dpi=_DPI)
     if title:
@@ -178,7 +176,7 @@ def _bev_figure(pano_bgr: np.ndarray | None, panels: list[tuple[str, np.ndarray]
         _draw_panorama(fig.add_axes(layout.rect(_PAD, _TITLE_H, pano_w, pano_h)), pano_bgr, (pano_w, pano_h))
     for k, (name, masks) in enumerate(panels):
         ax = fig.add_axes(layout.rect(layout.panel_left(k), layout.panel_top, _PANEL, _PANEL))
-        _draw_bev(ax, masks, dataset, range_m)
+        _draw_bev(ax, masks, dataset, classes, range_m)
         ax.set_title(name, fontsize=12)
     handles = [Patch(facecolor=colours[c] / 255, edgecolor="black", linewidth=0.5, label=name)
                for c, name in enumerate(classes)]
@@ -199,9 +197,10 @@ def _draw_panorama(ax: Axes, pano_bgr: np.ndarray, size: tuple[int, int]) -> Non
     ax.set_yticks([])
 
 
-def _draw_bev(ax: Axes, masks: np.ndarray, dataset: str, range_m: Sequence[float] | None) -> None:
+def _draw_bev(ax: Axes, masks: np.ndarray, dataset: str, classes: Sequence[str],
+              range_m: Sequence[float] | None) -> None:
     """One BEV map forward up, with the ego vehicle marked; axes in metres or in cells."""
-    image = colorize(bev_to_screen(np.asarray(masks)), dataset)
+    image = colorize(bev_to_screen(np.asarray(masks)), dataset, classes)
     if range_m is None:
         rows, cols = image.shape[:2]
         xmin, xmax, ymin, ymax = -cols / 2, cols / 2, -rows / 2, rows / 2
@@ -233,9 +232,9 @@ def ratio_chart(dataset: str, classes: Sequence[str], pixel_ratio: np.ndarray, p
     Both bars of a class take the class colour: the pixel ratio solid, the presence ratio hatched. Each
     bar carries its value, so ratios too small to see (thin markings) can still be read.
     """
-    colours = palette(dataset) / 255
-    if not len(classes) == len(colours) == len(pixel_ratio) == len(presence_ratio):
-        raise OneBevError(f"{dataset}: {len(colours)} classes but {len(classes)} names, "
+    colours = palette(dataset, classes) / 255
+    if not len(classes) == len(pixel_ratio) == len(presence_ratio):
+        raise OneBevError(f"{dataset}: {len(classes)} classes but "
                          f"{len(pixel_ratio)} pixel ratios, {len(presence_ratio)} presence ratios")
     width, height = ratio_chart_size_px(len(classes))
     fig = Figure(figsize=(width / _DPI, height / _DPI), dpi=_DPI)

@@ -27,11 +27,12 @@ from pyquaternion import Quaternion
 
 from build_checks import assert_fails_naming
 from cli.build import main
-from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
+from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.codec import decode_panorama
 from stitcher.shards import file_sha256, read_manifest
 from stitcher.sources.nuscenes_map import patch_devkit_multilinestring
 from stitcher.synth import make_nuscenes
+from test_nuscenes_objects import independent_mask, levelled
 
 SCENES = 3  # make_nuscenes: scene-0061, scene-0553 (mini_train), scene-0103 (mini_val), two locations
 FRAMES_PER_SCENE = 3
@@ -82,13 +83,21 @@ def expected_frames(nusc: NuScenes, split: str) -> list[str]:
     return tokens
 
 
+def devkit_lidar2global(nusc: NuScenes, token: str) -> np.ndarray:
+    """The sample's LIDAR_TOP -> global transform, from the devkit's records."""
+    lidar = nusc.get("sample_data", nusc.get("sample", token)["data"]["LIDAR_TOP"])
+    pose, calib = nusc.get("ego_pose", lidar["ego_pose_token"]), nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])
+    matrix = np.eye(4)
+    matrix[:3, :3] = Quaternion(pose["rotation"]).rotation_matrix @ Quaternion(calib["rotation"]).rotation_matrix
+    matrix[:3, 3] = Quaternion(pose["rotation"]).rotate(calib["translation"]) + np.asarray(pose["translation"])
+    return matrix
+
+
 def devkit_labels(nusc: NuScenes, root: Path, token: str, drivable_area: str) -> np.ndarray:
     """The label as the authors' script computes it: get_map_mask around LIDAR_TOP, transposed (0, 2, 1)."""
     patch_devkit_multilinestring()
-    lidar = nusc.get("sample_data", nusc.get("sample", token)["data"]["LIDAR_TOP"])
-    pose, calib = nusc.get("ego_pose", lidar["ego_pose_token"]), nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])
-    rotation = Quaternion(pose["rotation"]).rotation_matrix @ Quaternion(calib["rotation"]).rotation_matrix
-    centre = Quaternion(pose["rotation"]).rotate(calib["translation"]) + np.asarray(pose["translation"])
+    lidar2global = devkit_lidar2global(nusc, token)
+    rotation, centre = lidar2global[:3, :3], lidar2global[:3, 3]
     location = nusc.get("log", nusc.get("scene", nusc.get("sample", token)["scene_token"])["log_token"])["location"]
     nusc_map = NuScenesMap(str(root), location)
     angle = math.degrees(math.atan2(rotation[1, 0], rotation[0, 0]))
@@ -154,6 +163,42 @@ def test_summary_table(synth_root, devkit, tmp_path) -> None:
     rows = {line.split()[0]: line.split()[1:] for line in result.output.splitlines() if line.startswith("mini_")}
     assert rows == {"mini_train": ["2", "1", "0", "1"], "mini_val": ["2", "1", "0", "1"]}
     assert "frames/s" in result.output
+
+
+def test_map_and_objects_build(synth_root, devkit, reference_build, tmp_path) -> None:
+    """The six map channels are the map build's; vehicle and pedestrian are the annotations' footprints."""
+    out = tmp_path / "out"
+    result = build(*common(synth_root, out, "--classes", "map+objects", "--min-visibility", "2"))
+    assert result.exit_code == 0, result.output
+    manifest = read_manifest(out)
+    assert manifest["classes"] == [*NUSCENES_CLASSES, "vehicle", "pedestrian"]
+    assert manifest["source"]["objects"] == {"classes": list(NUSCENES_OBJECT_CLASSES), "min_visibility": 2}
+    assert "objects" not in read_manifest(reference_build)["source"]
+    totals, in_carpark = np.zeros(2), 0
+    for ours_path, map_path in zip(shard_files(out), shard_files(reference_build)):
+        with h5py.File(ours_path) as ours, h5py.File(map_path) as map_only:
+            assert ours["bev"].shape[1] == 8 and list(ours["frame_id"]) == list(map_only["frame_id"])
+            np.testing.assert_array_equal(ours["bev"][:, :6], map_only["bev"][:])
+            for i, token in enumerate(ours["frame_id"].asstr()[:]):
+                records = [devkit.get("sample_annotation", t) for t in devkit.get("sample", token)["anns"]]
+                kept = [r for r in records if int(r["visibility_token"]) >= 2]
+                pose = levelled(devkit_lidar2global(devkit, token))
+                bev = ours["bev"][i]
+                for c, prefix in enumerate(("vehicle.", "human.pedestrian.")):
+                    expected, ambiguous = independent_mask(kept, pose, prefix)
+                    assert not (((bev[6 + c] == 1) != expected) & ~ambiguous).any()
+                totals += bev[6:].sum(axis=(1, 2))
+                in_carpark += int((bev[6] & bev[NUSCENES_CLASSES.index("carpark_area")]).sum())
+    assert totals.min() > 0  # the synthetic world's parked cars and walkers are there
+    assert in_carpark >= 0.9 * totals[0]  # its cars are parked: the objects sit on the map in the same frame
+
+
+def test_object_options_are_checked_at_the_edge(synth_root, tmp_path) -> None:
+    result = build(*common(synth_root, tmp_path / "out", "--min-visibility", "2"))
+    assert result.exit_code == 2 and "--min-visibility needs --classes map+objects" in result.output
+    result = build(*common(synth_root, tmp_path / "out", "--classes", "map+objects", "--min-visibility", "5"))
+    assert result.exit_code == 2 and "--min-visibility" in result.output
+    assert not (tmp_path / "out").exists()
 
 
 def wait_for(predicate, timeout: float = 60.0) -> None:

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from cli.show import main as show_main
-from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
+from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CLASSES, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.errors import OneBevError
 from stitcher.palette import bev_to_screen, colorize, draw_order, palette
 from stitcher.preview import frame_figure, frame_figure_size_px, prediction_figure, prediction_figure_size_px
@@ -34,6 +34,21 @@ def test_palette_has_one_distinct_colour_per_class(dataset):
     assert sorted(draw_order(dataset)) == list(range(len(colours)))
     colours[0] = 255 - colours[0]  # a copy: callers cannot change the shared palette
     assert tuple(palette(dataset)[0]) != tuple(colours[0])
+
+
+def test_nuscenes_palette_follows_the_class_list_of_a_map_and_objects_build():
+    classes = [*NUSCENES_CLASSES, *NUSCENES_OBJECT_CLASSES]
+    colours = palette("nuscenes-360", classes)
+    assert colours.shape == (8, 3) and len({tuple(c) for c in colours}) == 8
+    np.testing.assert_array_equal(colours[:6], palette("nuscenes-360"))  # map colours unchanged
+    order = [classes[c] for c in draw_order("nuscenes-360", classes)]
+    assert order[-2:] == ["vehicle", "pedestrian"]  # objects on top of every map class
+    assert palette("nuscenes-360", classes[::-1]).tolist() == colours[::-1].tolist()
+    masks = np.zeros((8, 1, 1), np.uint8)
+    masks[[0, 6], 0, 0] = 1
+    assert tuple(colorize(masks, "nuscenes-360", classes)[0, 0]) == tuple(colours[6])
+    with pytest.raises(OneBevError, match="'bus'"):
+        palette("nuscenes-360", ["drivable_area", "bus"])
 
 
 def test_unknown_dataset_is_a_clear_error():
@@ -124,6 +139,19 @@ def test_frame_figure_shows_the_map_forward_up(tmp_path, global_style):
     assert w_area == pytest.approx(c_area, rel=0.05) and w_area > 100 * 100
     px, py, _ = largest_blob_centre(image, np.array([30, 200, 40]))  # the panorama, now RGB
     assert py < wy  # above the map
+
+
+def test_frame_figure_of_a_map_and_objects_label_draws_the_car_ahead(tmp_path):
+    classes = [*NUSCENES_CLASSES, *NUSCENES_OBJECT_CLASSES]
+    bev = np.concatenate([corner_label(), np.zeros((2, 200, 200), np.uint8)])
+    bev[classes.index("vehicle"), 96:104, 150:170] = 1  # ahead of the ego, on no map class
+    out = tmp_path / "frame.png"
+    frame_figure(None, bev, "nuscenes-360", classes, out, range_m=(-50, 50, -50, 50))
+    image = read_rgb(out)
+    colours = palette("nuscenes-360", classes)
+    vx, vy, _ = largest_blob_centre(image, colours[classes.index("vehicle")])
+    dx, dy, _ = largest_blob_centre(image, colours[0])  # the drivable area around the ego
+    assert abs(vx - dx) < 3 and vy < dy  # straight ahead is straight up
 
 
 @pytest.mark.parametrize("with_pano,with_gt", [(False, True), (True, False)])

@@ -106,6 +106,34 @@ def test_devkit_loads_every_table_with_linked_records(root, nusc):
     assert len(rigs) > 7
 
 
+def test_parked_cars_and_walkers_are_annotated_boxes_of_the_world(nusc):
+    """Each annotation is a world box of its kind (real schema), a pedestrian stands on a walkway."""
+    worlds = {loc: make_world(loc, SEED) for loc in {log["location"] for log in nusc.log}}
+    walkways = {loc: unary_union([f.geometry for f in w.layer("walkway")]) for loc, w in worlds.items()}
+    seen = set()
+    for record in nusc.sample_annotation:
+        location = nusc.get("log", nusc.get("scene", nusc.get("sample", record["sample_token"])["scene_token"])
+                            ["log_token"])["location"]
+        kind = {"vehicle.car": "vehicle", "human.pedestrian.adult": "pedestrian"}[record["category_name"]]
+        matches = [b for b in worlds[location].boxes if b.kind == kind
+                   and math.hypot(b.x - record["translation"][0], b.y - record["translation"][1]) < 1e-6]
+        assert len(matches) == 1
+        thing = matches[0]
+        assert record["size"] == pytest.approx([thing.width, thing.length, thing.height])
+        assert Quaternion(record["rotation"]).yaw_pitch_roll[0] == pytest.approx(math.remainder(thing.yaw, math.tau))
+        assert record["visibility_token"] in {"1", "2", "3", "4"}
+        attribute = nusc.get("attribute", record["attribute_tokens"][0])["name"]
+        assert attribute == {"vehicle": "vehicle.parked", "pedestrian": "pedestrian.standing"}[kind]
+        if kind == "pedestrian":
+            assert walkways[location].contains(Point(thing.x, thing.y))
+        seen.add(kind)
+    assert seen == {"vehicle", "pedestrian"}
+    # Walkers come from a random stream of their own: the world without them is the world of before.
+    for world in worlds.values():
+        assert sum(b.kind == "pedestrian" for b in world.boxes) >= 10
+        assert all(b.kind == "pedestrian" for b in world.boxes[-sum(b.kind == "pedestrian" for b in world.boxes):])
+
+
 def test_map_masks_for_all_layers_show_every_class_near_the_route(root, nusc):
     present_frames = 0
     maps = {loc: NuScenesMap(str(root), loc) for loc in {log["location"] for log in nusc.log}}

@@ -15,7 +15,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from importlib import metadata
 from itertools import islice
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from nuscenes.nuscenes import NuScenes
@@ -23,11 +23,12 @@ from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
 from stitcher.camera import Rig
-from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
+from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.errors import DataError
 from stitcher.sources.base import DataSource, FrameRef
 from stitcher.sources.grids import NUSCENES_BEV
 from stitcher.sources.nuscenes_map import rasterizer_for
+from stitcher.sources.nuscenes_objects import ObjectLabels, frame_boxes, rasterize_boxes
 
 # Splits each release holds (DESIGN.md section 4 names only these five).
 VERSION_SPLITS = {
@@ -40,6 +41,14 @@ TABLES = (
     "log", "scene", "sample", "sample_data", "sample_annotation", "map",
 )
 LIDAR_CHANNEL = "LIDAR_TOP"
+
+
+class _LabelKey(NamedTuple):
+    """What a worker needs for one frame's label: the map, the lidar pose and (map+objects) the boxes."""
+
+    location: str
+    lidar2global: tuple[tuple[float, ...], ...]
+    boxes: np.ndarray | None  # frame_boxes rows, None for map-only labels
 
 
 def _pose_matrix(record: Mapping[str, Any]) -> np.ndarray:
@@ -115,6 +124,8 @@ class NuScenesSource(DataSource):
         version: ``v1.0-trainval``, ``v1.0-mini`` or ``v1.0-test``.
         drivable_area: ``layer`` (the devkit's drivable_area layer, as the released dataset) or
             ``segments`` (road_segment + lane, as the paper's text).
+        objects: None for the six map classes; else ``NUSCENES_OBJECT_CLASSES`` are appended, made from
+            the key frame's annotated boxes as ``objects`` selects (``stitcher.sources.nuscenes_objects``).
 
     Raises:
         DataError: naming the missing or unreadable folder/table.
@@ -124,12 +135,16 @@ class NuScenesSource(DataSource):
     classes = NUSCENES_CLASSES
     bev_grid = NUSCENES_BEV
 
-    def __init__(self, root: str | os.PathLike, version: str, *, drivable_area: str = "layer"):
+    def __init__(self, root: str | os.PathLike, version: str, *, drivable_area: str = "layer",
+                 objects: ObjectLabels | None = None):
         if drivable_area not in NUSCENES_CLASS_LAYERS:
             raise DataError(f"--drivable-area {drivable_area}: choose from {', '.join(NUSCENES_CLASS_LAYERS)}")
         self.root = Path(root).absolute()
         self.version = version
         self.drivable_area = drivable_area
+        self.objects = objects
+        if objects is not None:
+            self.classes = NUSCENES_CLASSES + NUSCENES_OBJECT_CLASSES
         _check_layout(self.root, version)
         self._nusc = _load_devkit(self.root, version)
 
@@ -161,7 +176,7 @@ class NuScenesSource(DataSource):
         for split in splits:
             key_frames = islice(self._key_frames(scene_names[split], samples_by_scene), limit)
             plan[split] = [self._frame(split, scene, location, sample, rigs) for scene, location, sample in key_frames]
-        self._check_maps({frame.label_key[0] for frames in plan.values() for frame in frames})
+        self._check_maps({frame.label_key.location for frames in plan.values() for frame in frames})
         return plan
 
     def _key_frames(self, names: Sequence[str], samples_by_scene: Mapping[str, list[dict]]
@@ -187,10 +202,13 @@ class NuScenesSource(DataSource):
         lidar = self._nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
         lidar2global = (_pose_matrix(self._nusc.get("ego_pose", lidar["ego_pose_token"]))
                         @ _pose_matrix(self._nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])))
+        boxes = None
+        if self.objects is not None:
+            boxes = frame_boxes([self._nusc.get("sample_annotation", t) for t in sample["anns"]], self.objects)
         return FrameRef(
             split=split, frame_id=sample["token"], scene=scene, timestamp=int(sample["timestamp"]),
             image_paths=tuple(str(self.root / sd["filename"]) for sd in cams), rig=rig,
-            label_key=(location, tuple(map(tuple, lidar2global.tolist()))),
+            label_key=_LabelKey(location, tuple(map(tuple, lidar2global.tolist())), boxes),
         )
 
     def _check_maps(self, locations: set[str]) -> None:
@@ -200,10 +218,21 @@ class NuScenesSource(DataSource):
                 raise DataError(f"{path}: missing nuScenes map expansion file for location {location}")
 
     def labels(self, frame: FrameRef) -> np.ndarray:
-        """(6, 200, 200) uint8 map label of the frame's 100 m patch around LIDAR_TOP (DESIGN.md section 3)."""
-        location, lidar2global = frame.label_key
-        return rasterizer_for(str(self.root), location, self.drivable_area).labels(np.asarray(lidar2global))
+        """(C, 200, 200) uint8 label of the frame's 100 m patch around LIDAR_TOP (DESIGN.md section 3).
+
+        The six map classes, then (map+objects) the object classes in the same grid.
+        """
+        location, lidar2global, boxes = frame.label_key
+        pose = np.asarray(lidar2global)
+        labels = rasterizer_for(str(self.root), location, self.drivable_area).labels(pose)
+        if boxes is None:
+            return labels
+        return np.concatenate([labels, rasterize_boxes(boxes, pose)])
 
     def describe(self) -> dict[str, Any]:
-        return {"name": "nuscenes", "root": str(self.root), "version": self.version,
-                "drivable_area": self.drivable_area, "devkit": f"nuscenes-devkit {metadata.version('nuscenes-devkit')}"}
+        described = {"name": "nuscenes", "root": str(self.root), "version": self.version,
+                     "drivable_area": self.drivable_area,
+                     "devkit": f"nuscenes-devkit {metadata.version('nuscenes-devkit')}"}
+        if self.objects is not None:  # absent for map-only builds, whose manifest stays as it was
+            described["objects"] = self.objects.describe()
+        return described

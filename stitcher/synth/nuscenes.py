@@ -173,8 +173,10 @@ class _Writer:
                                   "sample_data", "sample_annotation", "map")}
         self.tables.update(_static_tables(self.tokens))
         self.sensor_token = {r["channel"]: r["token"] for r in self.tables["sensor"]}
-        self.category_car = self.tables["category"][0]["token"]
-        self.attribute_parked = self.tables["attribute"][1]["token"]
+        # The (category, attribute) of each annotated box kind.
+        self.annotated = {"vehicle": (self.tokens("category", "vehicle.car"), self.tokens("attribute", "vehicle.parked")),
+                          "pedestrian": (self.tokens("category", "human.pedestrian.adult"),
+                                         self.tokens("attribute", "pedestrian.standing"))}
         self.logs: dict[int, tuple[dict[str, Any], int, dict[str, str], Rig, dict[str, dict]]] = {}
 
     def log(self, index: int, location: str):
@@ -231,7 +233,7 @@ class _Writer:
                 pano = render_panorama(caster, rig.mean_translation, math.atan2(front[1], front[0]), lidar_pose)
                 write_image(self.gt_pano_dir / f"{sample_token}.png", pano)
             on_frame()
-        self._instances(plan.name, annotations)
+        self._instances(plan.name, world, annotations)
         self.tables["scene"].append({
             "token": scene_token, "log_token": log["token"], "nbr_samples": frames, "name": plan.name,
             "description": f"Synthetic drive in {plan.location}, from {plan.start_m:.0f} m along the main road",
@@ -264,21 +266,27 @@ class _Writer:
 
     def _annotate(self, world: World, pose: Pose, lidar_to_ego: np.ndarray, points: np.ndarray,
                   sample_token: str, annotations: dict[int, list[dict[str, Any]]]) -> None:
-        """Boxes of the parked cars within ``ANNOTATION_RANGE_M`` of the ego, lidar points counted."""
+        """Boxes of the parked cars and pedestrians within ``ANNOTATION_RANGE_M`` of the ego, lidar points counted.
+
+        The visibility token stands in for the real (camera-based) one by the lidar points on the box:
+        none -> 1 (0-40 %), under 5 -> 2, under 20 -> 3, else 4 (80-100 %).
+        """
         global_points = points[:, :3] @ (self._pose_matrix(pose) @ lidar_to_ego)[:3, :3].T
         global_points += (self._pose_matrix(pose) @ lidar_to_ego)[:3, 3]
-        for index, car in enumerate(world.boxes):
-            if car.kind != "vehicle" or math.hypot(car.x - pose.x, car.y - pose.y) > ANNOTATION_RANGE_M:
+        for index, thing in enumerate(world.boxes):
+            if thing.kind not in self.annotated or math.hypot(thing.x - pose.x, thing.y - pose.y) > ANNOTATION_RANGE_M:
                 continue
-            local = _in_box(global_points, car)
+            local = _in_box(global_points, thing)
+            visibility = 1 + int(np.searchsorted([1, 5, 20], local, side="right"))
             annotations.setdefault(index, []).append({
                 "token": self.tokens("sample_annotation", sample_token, index), "sample_token": sample_token,
-                "instance_token": "", "visibility_token": "4", "attribute_tokens": [self.attribute_parked],
-                "translation": [car.x, car.y, car.height / 2], "size": [car.width, car.length, car.height],
-                "rotation": list(Quaternion(axis=[0, 0, 1], angle=car.yaw).elements), "prev": "", "next": "",
+                "instance_token": "", "visibility_token": str(visibility),
+                "attribute_tokens": [self.annotated[thing.kind][1]],
+                "translation": [thing.x, thing.y, thing.height / 2], "size": [thing.width, thing.length, thing.height],
+                "rotation": list(Quaternion(axis=[0, 0, 1], angle=thing.yaw).elements), "prev": "", "next": "",
                 "num_lidar_pts": int(local), "num_radar_pts": 0})
 
-    def _instances(self, scene_name: str, annotations: dict[int, list[dict[str, Any]]]) -> None:
+    def _instances(self, scene_name: str, world: World, annotations: dict[int, list[dict[str, Any]]]) -> None:
         for index, records in sorted(annotations.items()):
             token = self.tokens("instance", scene_name, index)
             for k, record in enumerate(records):
@@ -287,7 +295,8 @@ class _Writer:
                 record["next"] = records[k + 1]["token"] if k + 1 < len(records) else ""
             self.tables["sample_annotation"].extend(records)
             self.tables["instance"].append({
-                "token": token, "category_token": self.category_car, "nbr_annotations": len(records),
+                "token": token, "category_token": self.annotated[world.boxes[index].kind][0],
+                "nbr_annotations": len(records),
                 "first_annotation_token": records[0]["token"], "last_annotation_token": records[-1]["token"]})
 
 

@@ -31,7 +31,7 @@ GROUND_COLOURS = np.array([
 ], dtype=np.float32)
 # CARLA semantic tag (old numbering) of each ground class, for the DeepAccident BEV image.
 GROUND_TAGS = np.array([22, 7, 14, 8, 7, 7, 6, 6, 6, 6], dtype=np.uint8)
-BOX_TAGS = {"building": 1, "vehicle": 10, "vegetation": 9, "pole": 5, "fence": 2, "static": 19}
+BOX_TAGS = {"building": 1, "vehicle": 10, "vegetation": 9, "pole": 5, "fence": 2, "static": 19, "pedestrian": 4}
 
 STRIPE_WIDTH, STRIPE_GAP = 0.5, 0.5
 DASH, DASH_GAP = 3.0, 5.0

@@ -5,9 +5,11 @@ U-shaped curve and runs west again, crossed by a north-south road at a four-way 
 intersection; pedestrian crossings with stop lines at the intersection arms and mid-block;
 walkways beside every road; two car parks with a hole (a kiosk) reached by driveways that are
 drivable area but neither road segment nor lane. Off the road stand buildings, parked cars,
-street lights, bushes, benches and a fence. Traffic drives on the right. The template is laid
+street lights, bushes, benches, a fence and pedestrians standing on the walkways. Traffic drives on
+the right. The template is laid
 out in local metres and then rotated and shifted per location (seeded jitter), so each location
-is a different world; the same (location, seed) always gives the same world.
+is a different world; the same (location, seed) always gives the same world. The pedestrians are
+drawn from a random stream of their own, so adding them left everything else of a world as it was.
 
 The ego route is the right inner lane of the main road; it goes through the four-way
 intersection, around the curve and through the T intersection.
@@ -44,7 +46,10 @@ ROAD_REACH = 120.0  # how far the straight roads run from the intersection
 POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
                   "stop_line", "carpark_area")
 LINE_LAYERS = ("road_divider", "lane_divider")
-BOX_KINDS = ("building", "vehicle", "vegetation", "pole", "fence", "static")
+BOX_KINDS = ("building", "vehicle", "vegetation", "pole", "fence", "static", "pedestrian")
+WALKER_OFFSET_M = 8.2  # from the road centre line: on the walkway, clear of the benches and poles
+WALKER_SPACING_M = 11.0
+WALKER_SHARE = 0.4  # of the candidate spots that get a pedestrian
 
 
 @dataclass(frozen=True)
@@ -165,8 +170,9 @@ def _flat(line: LineString, half_width: float) -> Polygon:
 class _TemplateBuilder:
     """Lays out the template town in local metres; ``World`` placement happens afterwards."""
 
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, walker_rng: np.random.Generator):
         self.rng = rng
+        self.walker_rng = walker_rng
         self.features: list[Feature] = []
         self.boxes: list[Box] = []
         self.radius = float(rng.uniform(36.0, 44.0))
@@ -198,6 +204,7 @@ class _TemplateBuilder:
             self.add("carpark_area", Polygon(shape.exterior.coords, [hole.exterior.coords]),
                      attributes={"orientation": 0.0})
         self._boxes(carparks)
+        self._walkers()
         return self.features, self.boxes, self.main.offset_curve(ROUTE_OFFSET)
 
     def _crossings(self) -> list[tuple[Polygon, list[Polygon]]]:
@@ -340,6 +347,21 @@ class _TemplateBuilder:
                 if self.rng.random() < 0.65 and shape.contains(car.footprint()) and not car.footprint().intersects(keep_out):
                     self._box("vehicle", x, y, 4.5, 1.9, float(self.rng.uniform(1.4, 1.7)), math.pi / 2)
 
+    def _walkers(self) -> None:
+        """Pedestrians (0.6 x 0.7 m, 1.6-1.85 m tall, facing anywhere) at random spots on the walkways."""
+        rng = self.walker_rng
+        walkway = self.union_of("walkway")
+        taken = unary_union([b.footprint() for b in self.boxes]).buffer(0.5)
+        for road in self.roads:
+            for side in (-1, 1):
+                line = road.offset_curve(side * WALKER_OFFSET_M)
+                for s in np.arange(3.0, line.length, WALKER_SPACING_M):
+                    keep, yaw, height = rng.random(), rng.uniform(-math.pi, math.pi), rng.uniform(1.6, 1.85)
+                    here = line.interpolate(float(s))
+                    spot = here.buffer(0.6)
+                    if keep < WALKER_SHARE and walkway.contains(spot) and not taken.intersects(spot):
+                        self._box("pedestrian", here.x, here.y, 0.7, 0.6, float(height), float(yaw))
+
     def _along(self, road: LineString, offset: float, spacing: float, kind: str, size, *,
                inside: str | None = None, avoid=None, start: float = 5.0) -> None:
         """Boxes every ``spacing`` m along ``road`` at a lateral ``offset``, where the ground allows."""
@@ -358,7 +380,8 @@ class _TemplateBuilder:
 
     def _box(self, kind: str, x, y, length, width, height, yaw) -> None:
         base = {"building": (150, 160, 175), "vehicle": (60, 60, 170), "vegetation": (40, 110, 35),
-                "pole": (120, 120, 120), "fence": (90, 100, 110), "static": (40, 90, 150)}[kind]
+                "pole": (120, 120, 120), "fence": (90, 100, 110), "static": (40, 90, 150),
+                "pedestrian": (70, 30, 150)}[kind]
         if kind == "vehicle":  # car paint from a small palette
             palette = ((40, 40, 180), (200, 200, 200), (30, 30, 30), (160, 90, 30), (60, 160, 200), (120, 120, 125))
             base = palette[int(self.rng.integers(len(palette)))]
@@ -379,7 +402,7 @@ def make_world(location: str, seed: int = 0) -> World:
     if location not in _PLACEMENT:
         raise ValueError(f"unknown location {location!r}; choose one of {', '.join(LOCATIONS)}")
     rng = np.random.default_rng([seed, LOCATIONS.index(location)])
-    features, boxes, route = _TemplateBuilder(rng).build()
+    features, boxes, route = _TemplateBuilder(rng, np.random.default_rng([seed, LOCATIONS.index(location), 1])).build()
     x0, y0, angle = _PLACEMENT[location]
     angle = math.radians(angle + float(rng.uniform(-5.0, 5.0)))
     x0, y0 = x0 + float(rng.uniform(-20, 20)), y0 + float(rng.uniform(-20, 20))

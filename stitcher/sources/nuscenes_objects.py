@@ -1,0 +1,140 @@
+"""nuScenes-360 object channels: a key frame's annotated 3-D boxes as filled footprints on the BEV grid.
+
+``--classes map+objects`` appends ``NUSCENES_OBJECT_CLASSES`` (vehicle, pedestrian) after the six map
+classes. A box belongs to the class whose prefix starts its category name (``vehicle.`` as in
+Lift-Splat-Shoot, so ``vehicle.bicycle`` counts and ``animal`` does not); boxes whose nuScenes
+visibility token (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 % visible) is below the chosen minimum
+are dropped (Cross-View Transformers' vehicle benchmark uses 2).
+
+The footprints use the map labels' grid exactly (``stitcher.sources.nuscenes_map``, DESIGN.md
+section 3): the patch is centred on LIDAR_TOP and turned with the yaw of the lidar x-axis, cell
+``[i, j]`` has its centre at lidar ``(x, y) = (-50 + 0.5 i, -50 + 0.5 j)`` m (where the devkit's
+``get_map_mask`` puts pixel centres), and a cell is set when its centre lies in the box's footprint
+(edges included). Box height, roll and pitch are ignored, as the map patch ignores the lidar's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pyquaternion import Quaternion
+
+from stitcher.classes import NUSCENES_OBJECT_CLASSES, NUSCENES_OBJECT_PREFIXES
+from stitcher.errors import DataError
+from stitcher.sources.nuscenes_map import CANVAS, PATCH_SIZE_M, lidar_patch
+
+VISIBILITY_LEVELS = (1, 2, 3, 4)
+# Columns of a frame's box array.
+CLASS, X, Y, WIDTH, LENGTH, YAW = range(6)
+
+
+@dataclass(frozen=True)
+class ObjectLabels:
+    """The ``--classes map+objects`` choice: which annotated boxes the object channels hold.
+
+    Attributes:
+        min_visibility: the lowest nuScenes visibility token kept (1 keeps every box).
+    """
+
+    min_visibility: int = 1
+
+    def __post_init__(self) -> None:
+        if self.min_visibility not in VISIBILITY_LEVELS:
+            raise DataError(f"--min-visibility {self.min_visibility}: choose from 1, 2, 3, 4")
+
+    def describe(self) -> dict[str, Any]:
+        """The manifest's record of this choice."""
+        return {"classes": list(NUSCENES_OBJECT_CLASSES), "min_visibility": self.min_visibility}
+
+
+def object_class(category: str) -> int | None:
+    """Index in ``NUSCENES_OBJECT_CLASSES`` of a nuScenes category name, or None for other categories."""
+    for index, prefix in enumerate(NUSCENES_OBJECT_PREFIXES.values()):
+        if category.startswith(prefix):
+            return index
+    return None
+
+
+def frame_boxes(annotations: list[Mapping[str, Any]], choice: ObjectLabels) -> np.ndarray:
+    """The kept boxes of one key frame as an (n, 6) float64 array.
+
+    Args:
+        annotations: the sample's ``sample_annotation`` records as the devkit holds them (with the
+            ``category_name`` it adds at load time).
+        choice: the visibility threshold.
+
+    Returns:
+        Rows (class index, centre x, centre y, width, length, yaw): global metres and the yaw in radians
+        of the box's length axis, counter-clockwise from global x.
+
+    Raises:
+        DataError: an annotation with an unknown visibility token.
+    """
+    rows = []
+    for record in annotations:
+        cls = object_class(record["category_name"])
+        if cls is None:
+            continue
+        try:
+            visibility = int(record["visibility_token"])
+        except (TypeError, ValueError):
+            visibility = 0
+        if visibility not in VISIBILITY_LEVELS:
+            raise DataError(f"sample_annotation {record['token']}: visibility_token "
+                            f"{record['visibility_token']!r} is not one of 1..4")
+        if visibility < choice.min_visibility:
+            continue
+        width, length, _ = record["size"]
+        yaw = Quaternion(record["rotation"]).yaw_pitch_roll[0]
+        rows.append((cls, record["translation"][0], record["translation"][1], width, length, yaw))
+    return np.array(rows, dtype=np.float64).reshape(-1, 6)
+
+
+def rasterize_boxes(boxes: np.ndarray, lidar2global: np.ndarray, *, canvas: tuple[int, int] = CANVAS,
+                    patch_size_m: tuple[float, float] = PATCH_SIZE_M) -> np.ndarray:
+    """Filled box footprints in the map labels' layout, one channel per object class.
+
+    Args:
+        boxes: (n, 6) rows of :func:`frame_boxes`.
+        lidar2global: (4, 4) LIDAR_TOP -> global transform of the frame.
+        canvas: (height, width) of the devkit mask the map labels transpose, in cells.
+        patch_size_m: (height, width) of the patch in metres.
+
+    Returns:
+        ``labels[c, i, j]`` (len(NUSCENES_OBJECT_CLASSES), width, height) uint8 in {0, 1}: i = lidar x index
+        (0 = the far left), j = lidar y index (0 = behind), as ``MapRasterizer.labels``.
+    """
+    (cx, cy, patch_h, patch_w), angle_deg = lidar_patch(lidar2global, patch_size_m=patch_size_m)
+    size_i, size_j = canvas[1], canvas[0]
+    step_i, step_j = patch_w / size_i, patch_h / size_j
+    out = np.zeros((len(NUSCENES_OBJECT_CLASSES), size_i, size_j), np.uint8)
+    angle = math.radians(angle_deg)
+    cos_a, sin_a = math.cos(angle), math.sin(angle)
+    for cls, gx, gy, width, length, yaw in boxes:
+        # The box centre in the patch frame (lidar x right, y forward), then the cells its circle can reach.
+        bx = cos_a * (gx - cx) + sin_a * (gy - cy)
+        by = -sin_a * (gx - cx) + cos_a * (gy - cy)
+        reach = math.hypot(width, length) / 2
+        i0, i1 = _cell_span(bx, reach, step_i, patch_w, size_i)
+        j0, j1 = _cell_span(by, reach, step_j, patch_h, size_j)
+        if i0 >= i1 or j0 >= j1:
+            continue
+        px = np.arange(i0, i1) * step_i - patch_w / 2 - bx
+        py = np.arange(j0, j1) * step_j - patch_h / 2 - by
+        cos_b, sin_b = math.cos(yaw - angle), math.sin(yaw - angle)
+        along = px[:, None] * cos_b + py[None, :] * sin_b
+        across = py[None, :] * cos_b - px[:, None] * sin_b
+        inside = (np.abs(along) <= length / 2) & (np.abs(across) <= width / 2)
+        out[int(cls), i0:i1, j0:j1] |= inside
+    return out
+
+
+def _cell_span(centre: float, reach: float, step: float, extent: float, cells: int) -> tuple[int, int]:
+    """[first, stop) cell indices whose centres lie within ``reach`` of ``centre`` on one axis, clipped."""
+    first = math.ceil((centre - reach + extent / 2) / step)
+    stop = math.floor((centre + reach + extent / 2) / step) + 1
+    return max(first, 0), min(stop, cells)
