@@ -12,9 +12,22 @@ import torch
 from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
 from onebev_model.data import ShardDataset, to_network_input
 from onebev_model.training import pick_device
+from stitcher.equirect import equirect_to_panorama
 from stitcher.errors import DataError, OneBevError
 from stitcher.preview import prediction_figure
 from stitcher.shards import read_manifest
+
+
+def _load_equirect(path: Path, yaw_deg: float) -> tuple[np.ndarray, None, str, None]:
+    """A 2:1 equirectangular photo as a panorama of our frame (``stitcher.equirect``), with a title."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DataError(f"--equirect: {path} is not a readable image")
+    try:
+        pano = equirect_to_panorama(image, yaw_deg)
+    except OneBevError as error:
+        raise DataError(f"--equirect: {path}: {error}") from None
+    return pano, None, f"{path.name} (equirectangular, yaw {yaw_deg:g} deg)", None
 
 
 def _load_frame(pano: Path | None, data: Path | None, split: str, index: int | None,
@@ -39,6 +52,10 @@ def _load_frame(pano: Path | None, data: Path | None, split: str, index: int | N
               help="RUN/best.pt or RUN/last.pt written by onebev-train")
 @click.option("--pano", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="a 360-degree panorama image (600x9600 like the shards', any size is resized)")
+@click.option("--equirect", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="a 2:1 equirectangular 360-degree photo: its band of +-16.7 degrees becomes the panorama")
+@click.option("--yaw", "yaw_deg", type=float, default=0.0, show_default=True,
+              help="with --equirect: the photo direction (degrees right of its centre) taken as forward")
 @click.option("--data", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="shard folder: predict a stored frame and show its ground truth beside")
 @click.option("--split", default="val", show_default=True)
@@ -48,15 +65,18 @@ def _load_frame(pano: Path | None, data: Path | None, split: str, index: int | N
 @click.option("--threshold", type=click.FloatRange(0, 1), default=0.5, show_default=True,
               help="class probability from which a cell is drawn as that class")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-def main(checkpoint: Path, pano: Path | None, data: Path | None, split: str, index: int | None, out_path: Path,
-         threshold: float, device: str) -> None:
+def main(checkpoint: Path, pano: Path | None, equirect: Path | None, yaw_deg: float, data: Path | None, split: str,
+         index: int | None, out_path: Path, threshold: float, device: str) -> None:
     """Predict the BEV semantic map of one panorama with CHECKPOINT and draw it."""
     try:
-        if (pano is None) == (data is None):
-            raise OneBevError("give exactly one of --pano FILE or --data OUT --index I")
+        if sum(given is not None for given in (pano, equirect, data)) != 1:
+            raise OneBevError("give exactly one of --pano FILE, --equirect FILE or --data OUT --index I")
         saved = load_checkpoint(checkpoint)
         input_size = checkpoint_config(saved).model.input_size
-        image, truth, title, range_m = _load_frame(pano, data, split, index, input_size)
+        if equirect is not None:
+            image, truth, title, range_m = _load_equirect(equirect, yaw_deg)
+        else:
+            image, truth, title, range_m = _load_frame(pano, data, split, index, input_size)
         torch_device = pick_device(device)
         model = rebuild_model(saved).to(torch_device)
         rgb = to_network_input(image, input_size)

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -202,6 +203,22 @@ def test_predict_command_draws_prediction_and_truth(toy, trained, tmp_path):
     outside = CliRunner().invoke(predict_main, ["--checkpoint", str(trained / "best.pt"), "--data", str(toy),
                                                 "--split", "mini_val", "--index", "2", "--out", str(picture)])
     assert outside.exit_code != 0 and "--index" in outside.output
+
+
+def test_predict_command_takes_an_equirectangular_photo(trained, tmp_path):
+    photo, picture = tmp_path / "photo.jpg", tmp_path / "bev.png"
+    cv2.imwrite(str(photo), np.random.default_rng(0).integers(0, 256, (300, 601, 3), dtype=np.uint8))
+    args = ["--checkpoint", str(trained / "best.pt"), "--out", str(picture), "--device", "cpu"]
+    result = CliRunner().invoke(predict_main, [*args, "--equirect", str(photo), "--yaw", "-30"])
+    assert result.exit_code == 0, result.output
+    height, width = cv2.imread(str(picture)).shape[:2]
+    assert (width, height) == prediction_figure_size_px(with_pano=True, with_gt=False)
+    cv2.imwrite(str(photo), np.zeros((300, 450, 3), np.uint8))
+    picture.unlink()
+    wrong = CliRunner().invoke(predict_main, [*args, "--equirect", str(photo)])
+    message = wrong.output.strip()
+    assert wrong.exit_code == 1 and "\n" not in message and str(photo) in message and "2:1" in message
+    assert not picture.exists()
 
 
 def test_torchrun_two_processes_train_and_write_one_checkpoint(toy, tmp_path):
