@@ -16,7 +16,8 @@ $BIN/onebev-synth deepaccident --out "$OUT/deepaccident-raw" --image-size 800x45
     --preview "$OUT/deepaccident-contact-sheet.png"
 
 step "2/7 build nuScenes-360 and DeepAccident-360"
-$BIN/onebev-build nuscenes --root "$OUT/nuscenes-raw" --version v1.0-mini --out "$OUT/nuscenes360"
+$BIN/onebev-build nuscenes --root "$OUT/nuscenes-raw" --version v1.0-mini --out "$OUT/nuscenes360" \
+    --classes map+objects  # the 6 map classes, then vehicle and pedestrian from the annotated boxes
 $BIN/onebev-build deepaccident --root "$OUT/deepaccident-raw" --out "$OUT/deepaccident360"
 
 step "3/7 class statistics"
