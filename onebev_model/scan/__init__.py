@@ -4,14 +4,19 @@ Backends, chosen per call from the tensors' device (`scan_backend` says which on
 `backend=` forces one and fails loudly if it cannot run there):
 - ``"numba"`` (CPU default): multithreaded numba kernels, forward and backward (`scan.numba_cpu`).
 - ``"mamba_ssm"`` (CUDA default when `mamba_ssm` imports): mamba-ssm's CUDA kernel, same semantics.
-- ``"torch"`` (any other device, e.g. CUDA without mamba-ssm): two-level chunked scan (`scan.chunked`).
-numba and torch share one autograd Function whose backward recomputes the states from chunk-entry
-states, so memory stays O(inputs + outputs) whatever L is. All of them compute in float32 (float64
-when u is float64, which lets gradcheck run) and return u's dtype.
+- ``"triton"`` (CUDA default without mamba-ssm, when triton is installed): Triton kernels
+  (`scan.triton_scan`); on CPU only under Triton's interpreter (TRITON_INTERPRET=1 set before
+  triton is imported), which the tests use.
+- ``"torch"`` (any other device, e.g. CUDA with neither): two-level chunked scan (`scan.chunked`).
+The environment variable ONEBEV_SCAN_BACKEND (one of the names above, or "auto") forces a backend
+for every call that does not pass one. numba, triton and torch share one autograd Function whose
+backward recomputes the states from chunk-entry states, so memory stays O(inputs + outputs)
+whatever L is. All of them compute in float32 (float64 when u is float64, which lets gradcheck run)
+and return u's dtype.
 
-Every engine (`scan.numba_cpu`, `scan.chunked`) implements the same core recurrence on already
-prepared tensors (delta after bias and softplus, everything in one float dtype), per batch b,
-channel d, state index n and step t:
+Every engine (`scan.numba_cpu`, `scan.chunked`, `scan.triton_scan`) implements the same core
+recurrence on already prepared tensors (delta after bias and softplus, everything in one float
+dtype), per batch b, channel d, state index n and step t:
 
     h_t = exp(delta_t * A) * h_{t-1} + delta_t * B_t * u_t,   h_0 = 0
     y_t = sum_n C_t * h_t
@@ -25,7 +30,9 @@ steps. Shapes: u, delta (batch, dim, L); A (dim, N); B, C (batch, groups, N, L).
 from __future__ import annotations
 
 import functools
+import importlib.util
 import math
+import os
 from typing import Callable, Literal, NamedTuple
 
 import torch
@@ -37,7 +44,9 @@ from onebev_model.scan.reference import selective_scan_reference
 
 __all__ = ["selective_scan_fn", "selective_scan_reference", "scan_backend", "default_chunk_size"]
 
-Backend = Literal["auto", "numba", "torch", "mamba_ssm"]
+Backend = Literal["auto", "numba", "torch", "triton", "mamba_ssm"]
+BACKENDS = ("numba", "torch", "triton", "mamba_ssm")
+BACKEND_VARIABLE = "ONEBEV_SCAN_BACKEND"
 
 
 class _Kernels(NamedTuple):
@@ -61,13 +70,35 @@ def _mamba_selective_scan() -> Callable[..., Tensor] | None:
     return mamba_fn
 
 
+def _triton_kernels() -> _Kernels:
+    """The Triton engine, imported on first use (importing triton is slow and fixes its interpreter mode)."""
+    from onebev_model.scan import triton_scan
+
+    return _Kernels(triton_scan.forward, triton_scan.backward)
+
+
+def _triton_installed() -> bool:
+    return importlib.util.find_spec("triton") is not None
+
+
 def scan_backend(device: torch.device | str) -> str:
-    """Backend `selective_scan_fn(backend="auto")` uses for tensors on `device`."""
+    """Backend `selective_scan_fn(backend="auto")` uses for tensors on `device`.
+
+    ONEBEV_SCAN_BACKEND, when set to a backend name, wins; otherwise CPU gets numba and CUDA gets
+    mamba-ssm if it imports, else triton if it is installed, else the chunked torch scan.
+    """
+    forced = os.environ.get(BACKEND_VARIABLE, "auto")
+    if forced not in (*BACKENDS, "auto"):
+        raise ValueError(f"{BACKEND_VARIABLE}={forced!r} is not a scan backend (auto, {', '.join(BACKENDS)})")
+    if forced != "auto":
+        return forced
     device = torch.device(device)
     if device.type == "cpu":
         return "numba"
     if device.type == "cuda" and _mamba_selective_scan() is not None:
         return "mamba_ssm"
+    if device.type == "cuda" and _triton_installed():
+        return "triton"
     return "torch"
 
 
@@ -114,7 +145,8 @@ def selective_scan_fn(
         delta' = softplus(delta + delta_bias) if delta_softplus else delta + delta_bias
         h_t = exp(delta'_t A) h_{t-1} + delta'_t B_t u_t,  h_0 = 0
         y_t = sum_n C_t h_t + D u_t;  y *= silu(z) if z is given
-    chunk_size: steps per chunk of the recomputing backward (default ~sqrt(L)); ignored by mamba_ssm.
+    chunk_size: steps per chunk of the recomputing backward (default ~sqrt(L)); triton rounds it to a
+    power of two in [16, 128]; ignored by mamba_ssm.
     """
     _check_shapes(u, delta, A, B, C, D, z, delta_bias)
     chosen = scan_backend(u.device) if backend == "auto" else backend
@@ -132,7 +164,8 @@ def selective_scan_fn(
     chunk = default_chunk_size(u.shape[2]) if chunk_size is None else chunk_size
     if not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"selective_scan_fn: chunk_size must be a positive int, got {chunk_size!r}")
-    y = _CoreScan.apply(u_, delta_, A_, B_, C_, chunk, _KERNELS[chosen])
+    kernels = _triton_kernels() if chosen == "triton" else _KERNELS[chosen]
+    y = _CoreScan.apply(u_, delta_, A_, B_, C_, chunk, kernels)
     if D is not None:
         y = torch.addcmul(y, D.to(dtype)[:, None], u_)
     if z is not None:
@@ -141,8 +174,10 @@ def selective_scan_fn(
 
 
 def _check_backend(backend: str, device: torch.device) -> None:
-    if backend not in _KERNELS and backend != "mamba_ssm":
-        raise ValueError(f"selective_scan_fn: unknown backend {backend!r} (auto, numba, torch, mamba_ssm)")
+    if backend not in BACKENDS:
+        raise ValueError(f"selective_scan_fn: unknown backend {backend!r} (auto, {', '.join(BACKENDS)})")
+    if backend == "triton":
+        _check_triton(device)
     if backend == "numba" and device.type != "cpu":
         raise ValueError(f"selective_scan_fn: backend 'numba' needs CPU tensors, got {device}")
     if backend == "mamba_ssm" and (device.type != "cuda" or _mamba_selective_scan() is None):
@@ -172,3 +207,16 @@ def _check_shapes(u, delta, A, B, C, D, z, delta_bias) -> None:
             )
     if B.shape != C.shape:
         raise ValueError(f"selective_scan_fn: B and C must have the same shape, got {tuple(B.shape)} and {tuple(C.shape)}")
+
+
+def _check_triton(device: torch.device) -> None:
+    """Triton runs CUDA tensors, and CPU tensors only under its interpreter; anything else is an error."""
+    if not _triton_installed():
+        raise ValueError("selective_scan_fn: backend 'triton' needs the triton package installed")
+    if device.type == "cpu" and os.environ.get("TRITON_INTERPRET") != "1":
+        raise ValueError(
+            "selective_scan_fn: backend 'triton' on CPU tensors needs Triton's interpreter "
+            "(TRITON_INTERPRET=1 set before triton is imported; slow, for tests); use CUDA tensors or backend 'numba'"
+        )
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"selective_scan_fn: backend 'triton' needs CUDA tensors, got {device}")
