@@ -187,6 +187,8 @@ class BuildSummary:
     missing_shards: int
     manifest_written: bool
     wall_s: float
+    rigs: int = 0  # distinct rigs (so lookup tables) in the whole plan
+    notes: tuple[str, ...] = ()  # the source's facts about its input (DataSource.notes)
 
     @property
     def frames_per_s(self) -> float:
@@ -452,6 +454,7 @@ def run_build(prepared: PreparedBuild, *, progress: Progress | None = None) -> B
         skipped_frames=sum(len(r.skipped) for r in built),
         built_shards=len(prepared.todo), kept_shards=len(prepared.kept), missing_shards=missing,
         manifest_written=missing == 0, wall_s=time.perf_counter() - start,
+        rigs=len(_distinct_rigs(prepared.shards)), notes=tuple(prepared.source.notes()),
     )
 
 
@@ -494,5 +497,6 @@ def _manifest(prepared: PreparedBuild, receipts: dict[int, Receipt]) -> dict[str
         bev={"size": list(grid.size), "resolution_m": grid.resolution_m, "range_m": list(grid.range_m)},
         splits=splits,
         skipped=[item for s in prepared.shards for item in receipts[s.ordinal].skipped],
-        source={**_source_entry(source, prepared.splits, options), "shard_size": options.shard_size},
+        source={**_source_entry(source, prepared.splits, options), "shard_size": options.shard_size,
+                "rigs": len(_distinct_rigs(prepared.shards))},
     )

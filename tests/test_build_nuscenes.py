@@ -7,6 +7,7 @@ order by ``splits``, samples by the ``next`` chain, labels by ``NuScenesMap.get_
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -19,6 +20,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+import shapely
 from click.testing import CliRunner, Result
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
@@ -30,7 +32,7 @@ from cli.build import main
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.codec import decode_panorama
 from stitcher.shards import file_sha256, read_manifest
-from stitcher.sources.nuscenes_map import patch_devkit_multilinestring
+from stitcher.sources.nuscenes_map import patch_devkit_multilinestring, rasterizer_for
 from stitcher.synth import make_nuscenes
 from test_nuscenes_objects import independent_mask, levelled
 
@@ -365,3 +367,59 @@ def test_scene_0061_reproduces_the_authors_panorama(scene_0061, tmp_path) -> Non
     mse = np.mean((ours - reference) ** 2)
     assert 10 * np.log10(255.0 ** 2 / max(mse, 1e-12)) >= 40.0
     assert np.mean(np.abs(ours - reference)) <= 1.0
+
+
+# ---- invalid map geometry ---------------------------------------------------------------------------
+
+def frame_location(nusc: NuScenes, token: str) -> tuple[str, np.ndarray]:
+    """The map location of a key frame and its LIDAR_TOP position (global x, y)."""
+    lidar = nusc.get("sample_data", nusc.get("sample", token)["data"]["LIDAR_TOP"])
+    pose = nusc.get("ego_pose", lidar["ego_pose_token"])
+    location = nusc.get("log", nusc.get("scene", nusc.get("sample", token)["scene_token"])["log_token"])["location"]
+    return location, np.asarray(pose["translation"][:2])
+
+
+def bowtie(centre: np.ndarray, half: float = 10.0) -> shapely.Polygon:
+    """A self-intersecting square ring crossing itself at ``centre``."""
+    (x, y), h = centre, half
+    return shapely.Polygon([(x - h, y - h), (x + h, y + h), (x + h, y - h), (x - h, y + h)])
+
+
+def test_invalid_map_polygon_is_repaired_and_reported(broken_root, devkit, tmp_path) -> None:
+    token = expected_frames(devkit, "mini_val")[0]
+    location, centre = frame_location(devkit, token)
+    path = broken_root / "maps" / "expansion" / f"{location}.json"
+    body = json.loads(path.read_text())
+    ring = list(bowtie(centre + 30.0).exterior.coords)[:-1]
+    body["node"] += [{"token": f"bowtie-node-{k}", "x": x, "y": y} for k, (x, y) in enumerate(ring)]
+    body["polygon"].append({"token": "bowtie-polygon", "holes": [],
+                            "exterior_node_tokens": [f"bowtie-node-{k}" for k in range(len(ring))]})
+    body["drivable_area"].append({"token": "bowtie-record", "polygon_tokens": ["bowtie-polygon"]})
+    path.write_text(json.dumps(body))
+    out = tmp_path / "out"
+    result = build(*common(broken_root, out, "--splits", "mini_val"))
+    assert result.exit_code == 0, result.output
+    assert f"map {location}: repaired 1 invalid polygons (drivable_area 1)" in result.output
+    manifest = read_manifest(out)
+    assert manifest["source"]["map_repairs"][location] == {"repaired": {"drivable_area": 1}, "dropped": {}}
+    assert manifest["skipped"] == [] and manifest["splits"]["mini_val"]["frames"] == FRAMES_PER_SCENE
+
+
+def test_label_failure_names_frame_layer_and_record_and_skip_bad_skips_it(broken_root, devkit, tmp_path) -> None:
+    tokens = expected_frames(devkit, "mini_val")
+    location, centre = frame_location(devkit, tokens[0])
+    # A geometry shapely fails on, planted behind the load-time repair in this process's rasterizer
+    # (the build below runs in-process with one worker and uses it).
+    layer = rasterizer_for(broken_root, location, "layer")._layers["drivable_area"]
+    layer.geoms[0] = bowtie(centre)
+    layer.tree = shapely.STRtree(layer.geoms)
+    culprit = f"layer drivable_area record {layer.tokens[0]}"
+    out = tmp_path / "out"
+    result = build(*common(broken_root, out, "--splits", "mini_val"))
+    assert_fails_naming(result, f"frame {tokens[0]}: ", out)
+    assert culprit in result.output
+    result = build(*common(broken_root, out, "--splits", "mini_val", "--skip-bad"))
+    assert result.exit_code == 0, result.output
+    skipped = read_manifest(out)["skipped"]
+    assert skipped and [s["frame_id"] for s in skipped] == tokens[:len(skipped)]
+    assert all(culprit in s["reason"] for s in skipped)

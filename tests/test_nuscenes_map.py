@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import shapely
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
@@ -300,3 +301,71 @@ def test_real_scene_0061_frame_equals_devkit():
     ours = rasterizer.labels(lidar2global)
     np.testing.assert_array_equal(ours, devkit_labels(rasterizer.map, lidar2global, "layer"))
     assert ours.reshape(6, -1).sum(axis=1).min() >= 2, "every class of the fixture map is in view"
+
+
+# ---- invalid geometry of real maps --------------------------------------------------------------
+
+BOWTIE = [(0.0, 0.0), (20.0, 20.0), (20.0, 0.0), (0.0, 20.0)]  # self-intersecting at (10, 10)
+HALVES = ([(0.0, 0.0), (10.0, 10.0), (0.0, 20.0)], [(20.0, 0.0), (20.0, 20.0), (10.0, 10.0)])
+
+
+def bowtie_maps(tmp_path: Path) -> tuple[Path, Path, dict[str, str]]:
+    """A map whose drivable_area and walkway hold a self-intersecting polygon, and the same map with each
+    drawn as its two valid triangles (what repairing it must give); also the bowtie records' tokens."""
+    roots, tokens = (tmp_path / "bowtie", tmp_path / "halves"), {}
+    for root in roots:
+        m = street_map()
+        if root.name == "bowtie":
+            tokens["drivable_area"] = m.area("drivable_area", (shifted(BOWTIE),))
+            tokens["walkway"] = m.area("walkway", (shifted([(x - 30, y) for x, y in BOWTIE]),))
+        else:
+            m.area("drivable_area", *[(shifted(half),) for half in HALVES])
+            for half in HALVES:
+                m.area("walkway", (shifted([(x - 30, y) for x, y in half]),))
+        m.write(root)
+    return *roots, tokens
+
+
+def test_invalid_polygons_are_repaired_at_load_and_drawn(tmp_path):
+    bowtie, halves, _ = bowtie_maps(tmp_path)
+    centre = (-11.0, 10.0)  # lidar x = global x: cell (i, j) = (2 (x - cx + 50), 2 (y - cy + 50))
+    lidar2global = pose(ORIGIN[0] + centre[0], ORIGIN[1] + centre[1], 0.0)
+    with pytest.raises(shapely.errors.GEOSException):  # what the devkit does with the drivable_area bowtie
+        devkit_labels(NuScenesMap(str(bowtie), LOCATION), lidar2global, "layer")
+    rasterizer = MapRasterizer(bowtie, LOCATION)
+    assert rasterizer.repairs.repaired == {"drivable_area": 1, "walkway": 1} and rasterizer.repairs.dropped == {}
+    labels = rasterizer.labels(lidar2global)
+    expected = devkit_labels(NuScenesMap(str(halves), LOCATION), lidar2global, "layer")
+    np.testing.assert_array_equal(labels, expected)
+    walkway = labels[NUSCENES_CLASSES.index("walkway")]
+    inside = (-25.0, 10.0)  # in the walkway bowtie's left triangle
+    assert walkway[int(2 * (inside[0] - centre[0] + 50)), int(2 * (inside[1] - centre[1] + 50))] == 1
+    assert MapRasterizer(halves, LOCATION).repairs.count() == 0
+
+
+def test_unrepairable_polygon_is_left_out_and_reported(tmp_path):
+    m = street_map()
+    m.write(tmp_path / "valid")
+    token = m.area("carpark_area", (shifted([(0.0, 30.0), (math.inf, 35.0), (5.0, 40.0)]),))
+    m.write(tmp_path / "infinite")
+    rasterizer = MapRasterizer(tmp_path / "infinite", LOCATION)
+    assert rasterizer.repairs.dropped == {"carpark_area": [token]} and rasterizer.repairs.repaired == {}
+    lidar2global = pose(*ORIGIN, 0.0)
+    np.testing.assert_array_equal(rasterizer.labels(lidar2global),
+                                  MapRasterizer(tmp_path / "valid", LOCATION).labels(lidar2global))
+
+
+def break_layer(rasterizer: MapRasterizer, layer: str) -> str:
+    """Put an invalid polygon behind the load-time repair into a layer (as a geometry shapely still failed on
+    would be); returns the token it is listed under."""
+    index = rasterizer._layers[layer]
+    index.geoms[0] = shapely.Polygon(shifted(BOWTIE))
+    index.tree = shapely.STRtree(index.geoms)
+    return index.tokens[0]
+
+
+def test_remaining_label_failure_names_layer_and_record(street_root, tmp_path):
+    rasterizer = MapRasterizer(street_root, LOCATION)
+    token = break_layer(rasterizer, "drivable_area")
+    with pytest.raises(nuscenes_map.MapGeometryError, match=rf"{LOCATION}.json: layer drivable_area record {token}"):
+        rasterizer.labels(pose(*ORIGIN, 0.0))

@@ -82,3 +82,7 @@ class DataSource(ABC):
     @abstractmethod
     def describe(self) -> dict[str, Any]:
         """What was read, with which options: the manifest's ``source`` entry (JSON-serialisable)."""
+
+    def notes(self) -> list[str]:
+        """One-line facts about the planned input worth telling the user (repaired map polygons, ...)."""
+        return []

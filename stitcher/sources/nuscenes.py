@@ -24,10 +24,10 @@ from pyquaternion import Quaternion
 
 from stitcher.camera import Rig
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
-from stitcher.errors import DataError
+from stitcher.errors import BadFrameError, DataError
 from stitcher.sources.base import DataSource, FrameRef
 from stitcher.sources.grids import NUSCENES_BEV
-from stitcher.sources.nuscenes_map import rasterizer_for
+from stitcher.sources.nuscenes_map import MapGeometryError, MapRepairs, rasterizer_for
 from stitcher.sources.nuscenes_objects import ObjectLabels, frame_boxes, rasterize_boxes
 
 # Splits each release holds (DESIGN.md section 4 names only these five).
@@ -145,6 +145,7 @@ class NuScenesSource(DataSource):
         self.objects = objects
         if objects is not None:
             self.classes = NUSCENES_CLASSES + NUSCENES_OBJECT_CLASSES
+        self.map_repairs: dict[str, MapRepairs] = {}  # per location in use, known once planned
         _check_layout(self.root, version)
         self._nusc = _load_devkit(self.root, version)
 
@@ -159,7 +160,9 @@ class NuScenesSource(DataSource):
         """Key frames of each split, scenes in the split's order and samples in time order.
 
         Raises DataError for a split the version lacks, a key frame without all six cameras and
-        LIDAR_TOP, or a map expansion file missing for a location in use.
+        LIDAR_TOP, or a map expansion file missing or unreadable for a location in use. Each map in
+        use is loaded here once, so a broken map stops the build before any frame and the polygons
+        repaired at load (``map_repairs``) are known to the manifest and the summary.
         """
         if self._nusc is None:
             raise DataError("NuScenesSource.plan() needs the tables, which are not shipped to workers")
@@ -176,7 +179,9 @@ class NuScenesSource(DataSource):
         for split in splits:
             key_frames = islice(self._key_frames(scene_names[split], samples_by_scene), limit)
             plan[split] = [self._frame(split, scene, location, sample, rigs) for scene, location, sample in key_frames]
-        self._check_maps({frame.label_key.location for frames in plan.values() for frame in frames})
+        locations = sorted({frame.label_key.location for frames in plan.values() for frame in frames})
+        self.map_repairs = {location: rasterizer_for(self.root, location, self.drivable_area).repairs
+                            for location in locations}
         return plan
 
     def _key_frames(self, names: Sequence[str], samples_by_scene: Mapping[str, list[dict]]
@@ -211,20 +216,18 @@ class NuScenesSource(DataSource):
             label_key=_LabelKey(location, tuple(map(tuple, lidar2global.tolist())), boxes),
         )
 
-    def _check_maps(self, locations: set[str]) -> None:
-        for location in sorted(locations):
-            path = self.root / "maps" / "expansion" / f"{location}.json"
-            if not path.is_file():
-                raise DataError(f"{path}: missing nuScenes map expansion file for location {location}")
-
     def labels(self, frame: FrameRef) -> np.ndarray:
         """(C, 200, 200) uint8 label of the frame's 100 m patch around LIDAR_TOP (DESIGN.md section 3).
 
-        The six map classes, then (map+objects) the object classes in the same grid.
+        The six map classes, then (map+objects) the object classes in the same grid. A map record
+        shapely fails on near the patch is this frame's BadFrameError (``--skip-bad``).
         """
         location, lidar2global, boxes = frame.label_key
         pose = np.asarray(lidar2global)
-        labels = rasterizer_for(str(self.root), location, self.drivable_area).labels(pose)
+        try:
+            labels = rasterizer_for(str(self.root), location, self.drivable_area).labels(pose)
+        except MapGeometryError as error:
+            raise BadFrameError(frame.frame_id, str(error)) from None
         if boxes is None:
             return labels
         return np.concatenate([labels, rasterize_boxes(boxes, pose)])
@@ -235,4 +238,20 @@ class NuScenesSource(DataSource):
                      "devkit": f"nuscenes-devkit {metadata.version('nuscenes-devkit')}"}
         if self.objects is not None:  # absent for map-only builds, whose manifest stays as it was
             described["objects"] = self.objects.describe()
+        repaired = {location: repairs.to_json() for location, repairs in self.map_repairs.items()
+                    if repairs.count() or repairs.dropped}
+        if repaired:  # absent where every map in use is valid, so those manifests stay as they were
+            described["map_repairs"] = repaired
         return described
+
+    def notes(self) -> list[str]:
+        """One line per map location in use that held invalid polygons."""
+        lines = []
+        for location, repairs in self.map_repairs.items():
+            if repairs.count():
+                per_layer = ", ".join(f"{layer} {n}" for layer, n in sorted(repairs.repaired.items()))
+                lines.append(f"map {location}: repaired {repairs.count()} invalid polygons ({per_layer})")
+            for layer, tokens in sorted(repairs.dropped.items()):
+                lines.append(f"map {location}: left out {len(tokens)} {layer} polygons that cannot be repaired "
+                             f"(record {', '.join(tokens)})")
+        return lines

@@ -18,13 +18,21 @@ Three things differ from calling the devkit directly; none changes a mask the de
   piece after piece), so the masks are the same bits; the tests and the bench compare them with the devkit.
 * a polygon whose edge lies exactly on the patch edge clips to a line or a mixed collection, on which the
   devkit raises ``AttributeError``; only the clip's polygonal parts are kept.
+* real maps hold invalid polygons (self-intersecting rings). The devkit drops them from every layer but
+  ``drivable_area``, where clipping one raises ``GEOSException``. Here each is repaired once, at load,
+  with ``shapely.make_valid`` (its polygonal parts kept) and counted in :attr:`MapRasterizer.repairs`, so
+  it is drawn rather than dropped or fatal. A polygon ``make_valid`` itself fails on (an infinite
+  coordinate) is left out, and its record token listed there too. Should shapely still fail on a
+  record while labelling a frame, :class:`MapGeometryError` names the layer and the record token.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -32,7 +40,9 @@ import shapely
 from nuscenes.map_expansion import map_api
 from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
 from shapely import affinity
+from shapely.errors import GEOSException
 from shapely.geometry import LineString, MultiPolygon, Polygon
+from shapely.geometry.base import BaseGeometry
 
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
 from stitcher.errors import DataError
@@ -41,6 +51,30 @@ PATCH_SIZE_M = (100.0, 100.0)
 CANVAS = (200, 200)
 PatchBox = tuple[float, float, float, float]
 _POLYGON, _MULTIPOLYGON = 3, 6  # shapely.get_type_id codes
+
+
+class MapGeometryError(DataError):
+    """A map record whose geometry shapely cannot clip or transform for some patch."""
+
+
+@dataclass
+class MapRepairs:
+    """What :class:`MapRasterizer` found wrong in a map's polygons at load, per layer.
+
+    Attributes:
+        repaired: invalid polygons made valid (``shapely.make_valid``, polygonal parts kept); one
+            that keeps no area is drawn as nothing, as it would be by a valid map.
+        dropped: record tokens whose polygon ``make_valid`` fails on, left out of the labels.
+    """
+
+    repaired: dict[str, int] = field(default_factory=dict)
+    dropped: dict[str, list[str]] = field(default_factory=dict)
+
+    def count(self) -> int:
+        return sum(self.repaired.values())
+
+    def to_json(self) -> dict[str, Any]:
+        return {"repaired": dict(self.repaired), "dropped": {k: list(v) for k, v in self.dropped.items()}}
 
 
 def lidar_patch(lidar2global: np.ndarray, *, patch_size_m: tuple[float, float] = PATCH_SIZE_M
@@ -162,39 +196,68 @@ def _clip(pieces: np.ndarray, patch: Polygon, is_polygon: bool) -> np.ndarray:
     return clipped[~shapely.is_empty(clipped)]
 
 
+def _polygonal_parts(geometry: BaseGeometry) -> Polygon | MultiPolygon:
+    """The Polygon parts of a geometry (a collection, a multi-part), as one Polygon or MultiPolygon."""
+    polygons = [part for part in shapely.get_parts(shapely.get_parts(geometry)) if part.geom_type == "Polygon"]
+    return polygons[0] if len(polygons) == 1 else MultiPolygon(polygons)
+
+
 class _LayerIndex:
     """One map layer's geometries in the devkit's record order, with an STRtree over them.
 
-    Holds exactly the geometries the devkit's ``_get_layer_polygon`` / ``_get_layer_line`` would clip:
-    every polygon of every ``drivable_area`` record, the valid polygon of each other polygon record,
-    the non-empty line of each line record.
+    Holds the geometries the devkit's ``_get_layer_polygon`` / ``_get_layer_line`` would clip: every
+    polygon of every ``drivable_area`` record, the polygon of each other polygon record, the non-empty
+    line of each line record; invalid polygons repaired (module docstring) and counted in ``repairs``.
+    ``tokens`` holds the record token of each geometry, for error messages.
     """
 
-    def __init__(self, nusc_map: NuScenesMap, layer: str):
+    def __init__(self, nusc_map: NuScenesMap, layer: str, repairs: MapRepairs):
         self.layer = layer
         self.is_polygon = layer in nusc_map.non_geometric_polygon_layers
         records = getattr(nusc_map, layer)
         explorer = nusc_map.explorer
         if layer == "drivable_area":
-            geoms = [explorer.extract_polygon(token) for record in records for token in record["polygon_tokens"]]
+            pairs = [(r["token"], explorer.extract_polygon(t)) for r in records for t in r["polygon_tokens"]]
         elif self.is_polygon:
-            geoms = [p for p in (explorer.extract_polygon(r["polygon_token"]) for r in records) if p.is_valid]
+            pairs = [(r["token"], explorer.extract_polygon(r["polygon_token"])) for r in records]
         else:
-            geoms = [g for g in (explorer.extract_line(r["line_token"]) for r in records) if not g.is_empty]
-        self.geoms = np.array(geoms, dtype=object)
+            pairs = [(r["token"], g) for r in records if not (g := explorer.extract_line(r["line_token"])).is_empty]
+        if self.is_polygon:
+            pairs = [(token, fixed) for token, polygon in pairs
+                     if (fixed := self._repaired(token, polygon, repairs)) is not None]
+        self.tokens = [token for token, _ in pairs]
+        self.geoms = np.array([geometry for _, geometry in pairs], dtype=object)
         self.tree = shapely.STRtree(self.geoms)
 
-    def patch_geometry(self, patch: Polygon, patch_box: PatchBox, patch_angle: float) -> np.ndarray:
-        """The devkit's ``get_map_geom`` for this layer: records clipped, turned by -angle, centred on 0.
+    def _repaired(self, token: str, polygon: Polygon, repairs: MapRepairs) -> Polygon | MultiPolygon | None:
+        """``polygon`` if valid, else its repair, else None; the last two are recorded in ``repairs``."""
+        if polygon.is_valid:
+            return polygon
+        try:
+            fixed = _polygonal_parts(shapely.make_valid(polygon))
+        except GEOSException:  # e.g. an infinite coordinate
+            repairs.dropped.setdefault(self.layer, []).append(token)
+            return None
+        repairs.repaired[self.layer] = repairs.repaired.get(self.layer, 0) + 1
+        return fixed
+
+    def candidates(self, patch: Polygon) -> np.ndarray:
+        """Indices of the geometries whose envelope meets ``patch``, in record order."""
+        # Envelope overlap is necessary for a non-empty intersection, so nothing the devkit keeps is lost;
+        # sorting keeps the devkit's drawing order, which matters because a later polygon's hole erases.
+        return np.sort(self.tree.query(patch))
+
+    def patch_geometry(self, indices: np.ndarray, patch: Polygon, patch_box: PatchBox, patch_angle: float
+                       ) -> np.ndarray:
+        """The devkit's ``get_map_geom`` for these geometries: clipped, turned by -angle, centred on 0.
 
         Args:
+            indices: which geometries (:meth:`candidates`).
             patch: the rotated patch polygon in global metres (``get_patch_coord(patch_box, angle)``).
             patch_box: (x, y, height, width), global metres.
             patch_angle: degrees.
         """
-        # Envelope overlap is necessary for a non-empty intersection, so nothing the devkit keeps is lost;
-        # sorting keeps the devkit's drawing order, which matters because a later polygon's hole erases.
-        pieces = _clip(self.geoms[np.sort(self.tree.query(patch))], patch, self.is_polygon)
+        pieces = _clip(self.geoms[indices], patch, self.is_polygon)
         x, y = patch_box[0], patch_box[1]
         pieces = _batched(affinity.rotate, pieces, -patch_angle, origin=(x, y), use_radians=False)
         pieces = _batched(affinity.affine_transform, pieces, [1.0, 0.0, 0.0, 1.0, -x, -y])
@@ -228,8 +291,9 @@ class MapRasterizer:
         self.map = _load_map(Path(dataroot), location)
         patch_devkit_multilinestring()
         needed = dict.fromkeys(layer for cls in NUSCENES_CLASSES for layer in self.class_layers[cls])
+        self.repairs = MapRepairs()
         try:
-            self._layers = {layer: _LayerIndex(self.map, layer) for layer in needed}
+            self._layers = {layer: _LayerIndex(self.map, layer, self.repairs) for layer in needed}
         except (KeyError, TypeError, ValueError) as exc:  # a record naming a missing node, a 2-point ring, ...
             raise DataError(f"{self.map.json_fname}: broken map geometry ({type(exc).__name__}: {exc})") from exc
 
@@ -238,16 +302,40 @@ class MapRasterizer:
 
         ``labels[c, i, j]``: class ``NUSCENES_CLASSES[c]``, i = lidar x index (0 = 50 m to the left),
         j = lidar y index (0 = 50 m behind): the devkit's ``get_map_mask`` transposed (0, 2, 1).
+
+        Raises:
+            MapGeometryError: naming the map file, layer and record token when shapely fails on a
+                record near the patch (only an unrepaired polygon is known to).
         """
         patch_box, patch_angle = lidar_patch(lidar2global, patch_size_m=self.patch_size_m)
         patch = NuScenesMapExplorer.get_patch_coord(patch_box, patch_angle)
-        masks = {name: self._draw(layer.patch_geometry(patch, patch_box, patch_angle), layer.is_polygon)
-                 for name, layer in self._layers.items()}
+        masks = {name: self._layer_mask(layer, patch, patch_box, patch_angle) for name, layer in self._layers.items()}
         out = np.zeros((len(NUSCENES_CLASSES), self.canvas[1], self.canvas[0]), np.uint8)
         for c, cls in enumerate(NUSCENES_CLASSES):
             for layer in self.class_layers[cls]:
                 out[c] |= masks[layer].T
         return out
+
+    def _layer_mask(self, layer: _LayerIndex, patch: Polygon, patch_box: PatchBox, patch_angle: float
+                    ) -> np.ndarray:
+        """One layer's (H, W) mask of the patch; on a shapely failure, find and name the record."""
+        def draw(indices: np.ndarray) -> np.ndarray:
+            return self._draw(layer.patch_geometry(indices, patch, patch_box, patch_angle), layer.is_polygon)
+
+        def fails(index: int) -> bool:
+            try:
+                draw(np.array([index]))
+            except GEOSException:
+                return True
+            return False
+
+        indices = layer.candidates(patch)
+        try:
+            return draw(indices)
+        except GEOSException as error:  # redo the batch one record at a time to name the culprit
+            culprit = next((index for index in indices if fails(index)), indices[0])
+            raise MapGeometryError(f"{self.map.json_fname}: layer {layer.layer} record {layer.tokens[culprit]}: "
+                                   f"shapely fails on it ({error})") from None
 
     def _draw(self, pieces: np.ndarray, is_polygon: bool) -> np.ndarray:
         """The devkit's ``_polygon_geom_to_mask`` / ``_line_geom_to_mask``, batched: an (H, W) mask.
