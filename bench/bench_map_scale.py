@@ -1,0 +1,215 @@
+"""Benchmark: nuScenes map labels at the real maps' scale, per build worker (memory and time per frame).
+
+The real map expansion files are far larger than the synthetic world's: singapore-onenorth holds about
+37,700 nodes and 4,900 polygons. This writes one synthetic map of at least that size for each of the four
+locations (a grid of city blocks whose roads, lanes, walkways, crossings, stop lines and car parks have
+curved, finely sampled borders, plus road and lane dividers), then, in a fresh process standing for one
+build worker, loads all four with ``rasterizer_for`` (what a worker does when its frames span all four
+locations) and labels random lidar poses in each.
+
+Columns: ``RSS MB`` is the worker's resident memory (``VmRSS``) after importing the libraries, after
+loading all four maps and after labelling; ``peak MB`` is ``VmHWM``; ``ms/frame`` is wall and CPU time of
+``MapRasterizer.labels`` divided by the frames labelled. Targets: <= 1.5 GB per worker, <= 20 ms per frame.
+
+Run: ``.venv/bin/python bench/bench_map_scale.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+REAL_NODES, REAL_POLYGONS = 37_700, 4_900  # singapore-onenorth, the smallest target per location
+BLOCKS = 18  # per side: ~15.5 polygons per block -> ~5,000 polygons
+PITCH_M, ROAD_HALF_M = 60.0, 6.0
+EDGE_POINTS = 4  # vertices per rectangle edge (real borders are curved and finely sampled)
+TARGET_MB, TARGET_MS = 1500.0, 20.0
+
+
+class _CityMap:
+    """Map-expansion v1.3 tables built record by record, tokens numbered per location."""
+
+    def __init__(self, location: str):
+        self.prefix = location
+        self.body: dict = {"version": "1.3", "canvas_edge": [BLOCKS * PITCH_M + 200.0] * 2,
+                           "arcline_path_3": {}, "connectivity": {}, "node": [], "line": [], "polygon": []}
+        for layer in ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
+                      "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light",
+                      "lane_connector"):
+            self.body[layer] = []
+
+    def _token(self, table: str) -> str:
+        return f"{self.prefix}-{table}-{len(self.body[table])}"
+
+    def _nodes(self, points: np.ndarray) -> list[str]:
+        tokens = []
+        for x, y in points:
+            tokens.append(self._token("node"))
+            self.body["node"].append({"token": tokens[-1], "x": float(x), "y": float(y)})
+        return tokens
+
+    def polygon(self, ring: np.ndarray, hole: np.ndarray | None = None) -> str:
+        token = self._token("polygon")
+        holes = [] if hole is None else [{"node_tokens": self._nodes(hole)}]
+        self.body["polygon"].append({"token": token, "exterior_node_tokens": self._nodes(ring), "holes": holes})
+        return token
+
+    def area(self, layer: str, *rings: np.ndarray, hole: np.ndarray | None = None, **extra) -> str:
+        token = self._token(layer)
+        if layer == "drivable_area":
+            geometry = {"polygon_tokens": [self.polygon(r) for r in rings]}
+        else:
+            geometry = {"polygon_token": self.polygon(rings[0], hole)}
+        self.body[layer].append({"token": token, **geometry, **extra})
+        return token
+
+    def line(self, layer: str, points: np.ndarray) -> None:
+        line = self._token("line")
+        self.body["line"].append({"token": line, "node_tokens": self._nodes(points)})
+        self.body[layer].append({"token": self._token(layer), "line_token": line})
+
+
+def _ring(x0: float, y0: float, x1: float, y1: float, bulge: float) -> np.ndarray:
+    """A rectangle with ``EDGE_POINTS`` vertices per edge, its edges bowed outwards by ``bulge`` metres."""
+    t = np.linspace(0.0, 1.0, EDGE_POINTS, endpoint=False)
+    bow = bulge * np.sin(np.pi * t)
+    edges = [np.c_[x0 + (x1 - x0) * t, y0 - bow], np.c_[x1 + bow, y0 + (y1 - y0) * t],
+             np.c_[x1 - (x1 - x0) * t, y1 + bow], np.c_[x0 - bow, y1 - (y1 - y0) * t]]
+    return np.concatenate(edges)
+
+
+def city_map(location: str, offset: tuple[float, float]) -> dict:
+    """One location's map: a BLOCKS x BLOCKS grid of blocks starting at ``offset`` (global metres)."""
+    m = _CityMap(location)
+    r, p = ROAD_HALF_M, PITCH_M
+    for bx in range(BLOCKS):
+        for by in range(BLOCKS):
+            x, y = offset[0] + bx * p, offset[1] + by * p  # a crossing's centre
+            east, north = _ring(x - r, y - r, x + p - r, y + r, 0.3), _ring(x - r, y + r, x + r, y + p - r, 0.3)
+            m.area("drivable_area", east, north)
+            m.area("road_segment", east, is_intersection=False)
+            m.area("road_segment", north, is_intersection=False)
+            for lane in ((x - r, y - r, x + p - r, y), (x - r, y, x + p - r, y + r),
+                         (x - r, y + r, x, y + p - r), (x, y + r, x + r, y + p - r)):
+                m.area("lane", _ring(*lane, 0.2), left_lane_divider_segments=[], right_lane_divider_segments=[])
+            for walk in ((x + r, y + r, x + p - r, y + r + 3), (x + r, y + p - r - 3, x + p - r, y + p - r),
+                         (x + r, y + r + 3, x + r + 3, y + p - r - 3), (x + p - r - 3, y + r + 3, x + p - r,
+                                                                        y + p - r - 3)):
+                m.area("walkway", _ring(*walk, 0.4))
+            crossing = m.area("ped_crossing", _ring(x + r + 1, y - r, x + r + 5, y + r, 0.0))
+            m.area("ped_crossing", _ring(x - r, y + r + 1, x + r, y + r + 5, 0.0))
+            m.area("stop_line", _ring(x + r + 6, y - r, x + r + 7, y, 0.0), stop_line_type="PED_CROSSING",
+                   ped_crossing_tokens=[crossing], traffic_light_tokens=[])
+            if (bx + by) % 2 == 0:
+                m.area("carpark_area", _ring(x + 15, y + 20, x + 45, y + 45, 1.0),
+                       hole=_ring(x + 25, y + 28, x + 35, y + 38, 0.5))
+            t = np.linspace(0.0, p, 24)
+            m.line("road_divider", np.c_[x - r + t, y + 0.3 * np.sin(t / 5)])
+            m.line("road_divider", np.c_[x + 0.3 * np.sin(t / 5), y + r + t * (p - 2 * r) / p])
+            m.line("lane_divider", np.c_[x - r + t, y - 3 + 0.8 * np.sin(t / 4)])
+            m.line("lane_divider", np.c_[x + 3 + 0.5 * np.sin(t / 4), y + r + t * (p - 2 * r) / p])
+    return m.body
+
+
+def random_poses(n: int, offset: tuple[float, float], seed: int) -> list[list[list[float]]]:
+    """``n`` lidar2global matrices inside the city, random yaw (as nested lists, for JSON)."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for x, y, yaw in zip(*(rng.uniform(100, BLOCKS * PITCH_M - 100, (2, n)) + np.array(offset)[:, None]),
+                         rng.uniform(-math.pi, math.pi, n)):
+        matrix = np.eye(4)
+        matrix[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        matrix[:3, 3] = (x, y, 1.8)
+        poses.append(matrix.tolist())
+    return poses
+
+
+def _memory_mb() -> dict[str, float]:
+    """This process's VmRSS and VmHWM (peak) in MB, from /proc."""
+    fields = {}
+    for line in Path("/proc/self/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            fields[key] = int(value.split()[0]) / 1024
+    return fields
+
+
+def worker(root: Path, frames: int) -> dict:
+    """One worker's run: import, load all four maps, label ``frames`` poses per location."""
+    from stitcher.sources.nuscenes_map import rasterizer_for
+
+    report = {"imported": _memory_mb()["VmRSS"]}
+    t0 = time.perf_counter()
+    rasterizers = {location: rasterizer_for(root, location) for location in LOCATIONS}
+    report["load_s"] = time.perf_counter() - t0
+    report["loaded"] = _memory_mb()["VmRSS"]
+    poses = [np.array(p) for i, location in enumerate(LOCATIONS)
+             for p in random_poses(frames, _offset(i), seed=i)]
+    where = [location for location in LOCATIONS for _ in range(frames)]
+    wall, cpu = time.perf_counter(), time.process_time()
+    ink = sum(int(rasterizers[location].labels(pose).sum()) for location, pose in zip(where, poses))
+    report["wall_ms"] = (time.perf_counter() - wall) / len(poses) * 1e3
+    report["cpu_ms"] = (time.process_time() - cpu) / len(poses) * 1e3
+    report["labelled"] = _memory_mb()["VmRSS"]
+    report["peak"] = _memory_mb()["VmHWM"]
+    report["frames"] = len(poses)
+    report["ink"] = ink
+    return report
+
+
+def _offset(index: int) -> tuple[float, float]:
+    return (300.0 + 500.0 * index, 400.0 + 300.0 * index)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer labelled frames (same map size)")
+    parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)  # internal: run as the worker
+    parser.add_argument("--frames", type=int, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker is not None:
+        print(json.dumps(worker(args.worker, args.frames)))
+        return
+    print(f"load average at start: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    frames = 25 if args.quick else 100
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        (root / "maps" / "expansion").mkdir(parents=True)
+        sizes = []
+        for index, location in enumerate(LOCATIONS):
+            body = city_map(location, _offset(index))
+            path = root / "maps" / "expansion" / f"{location}.json"
+            path.write_text(json.dumps(body))
+            sizes.append((location, len(body["node"]), len(body["polygon"]), len(body["line"]),
+                          path.stat().st_size / 1e6))
+        print(f"{'location':<26}{'nodes':>8}{'polygons':>10}{'lines':>8}{'JSON MB':>9}")
+        for location, nodes, polygons, lines, megabytes in sizes:
+            print(f"{location:<26}{nodes:>8,}{polygons:>10,}{lines:>8,}{megabytes:>9.1f}")
+        assert all(n >= REAL_NODES and p >= REAL_POLYGONS for _, n, p, _, _ in sizes), "map below real size"
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        command = [sys.executable, __file__, "--worker", str(root), "--frames", str(frames)]
+        report = json.loads(subprocess.run(command, check=True, capture_output=True, text=True, env=env,
+                                           cwd=Path(__file__).resolve().parents[1]).stdout)
+    print(f"\none worker, all {len(LOCATIONS)} locations loaded (load {report['load_s']:.1f} s), "
+          f"{report['frames']} frames labelled")
+    print(f"{'RSS MB imported':>16}{'loaded':>9}{'labelled':>10}{'peak MB':>9}{'wall ms/f':>11}{'CPU ms/f':>10}")
+    print(f"{report['imported']:>16.0f}{report['loaded']:>9.0f}{report['labelled']:>10.0f}{report['peak']:>9.0f}"
+          f"{report['wall_ms']:>11.1f}{report['cpu_ms']:>10.1f}")
+    memory_ok, time_ok = report["peak"] <= TARGET_MB, report["cpu_ms"] <= TARGET_MS
+    print(f"targets: peak <= {TARGET_MB:.0f} MB per worker: {'met' if memory_ok else 'MISSED'}; "
+          f"<= {TARGET_MS:.0f} ms per frame (CPU): {'met' if time_ok else 'MISSED'}")
+    print(f"load average at end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+
+
+if __name__ == "__main__":
+    main()
