@@ -20,7 +20,8 @@ import numpy as np
 from bench_build import BUILD_HEADER, build_rows, print_table
 
 from stitcher.classes import DEEPACCIDENT_TAGS
-from stitcher.sources.deepaccident import DeepAccidentSource, bev_labels, read_bev_image
+from stitcher.sources.deepaccident import DeepAccidentSource, bev_labels
+from stitcher.sources.deepaccident_layout import read_bev_image
 from stitcher.synth import make_deepaccident
 
 

@@ -3,7 +3,8 @@
 A :class:`Camera` carries what affects a lookup table: image size, intrinsics, the camera->ego
 rotation and translation (camera axes in OpenCV convention: x right, y down, z along the optical
 axis; ego axes: x forward, y left, z up, metres) and the nominal field of view used by the paper
-geometry. A :class:`Rig` is six cameras in the C1..C6 order of ``stitcher.classes``.
+geometry. A :class:`Rig` is six cameras in the C1..C6 order of ``stitcher.classes``; a
+:class:`RigPool` makes rigs that differ only by calibration noise one rig (one lookup table).
 """
 
 from __future__ import annotations
@@ -18,6 +19,12 @@ from pyquaternion import Quaternion
 from stitcher.classes import NOMINAL_FOV_DEG, NUSCENES_CAMERAS
 from stitcher.errors import CalibrationError
 
+# Two cameras closer than this are one camera (DeepAccident recomputes its calibration per frame in
+# float32 from world transforms, so one rig jitters by 1e-6..1e-5 from frame to frame).
+POSITION_TOLERANCE_M = 1e-4
+ROTATION_TOLERANCE_RAD = 1e-5
+INTRINSICS_TOLERANCE = 1e-5  # relative to the largest intrinsic entry (0.01 px at f = 1000 px)
+
 
 @dataclass(frozen=True, eq=False)
 class Camera:
@@ -30,6 +37,10 @@ class Camera:
         rotation: 3x3 camera->ego rotation matrix.
         translation: camera centre in the ego frame, metres, shape (3,).
         nominal_fov_deg: horizontal FOV the paper geometry assumes (70 or 110 degrees).
+        raw_focal: ``K[0,0], K[1,1]`` of the intrinsic matrix as the dataset file stores it, where
+            that is not a plain pinhole K (DeepAccident folds the UE -> optical axis swap into it,
+            so these are cx and 0); the paper geometry's radius offset reads these raw entries, as
+            the authors' stitcher does. None: they are fx, fy.
     """
 
     name: str
@@ -39,12 +50,15 @@ class Camera:
     rotation: np.ndarray
     translation: np.ndarray
     nominal_fov_deg: float
+    raw_focal: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         for field in ("intrinsics", "rotation", "translation"):
             value = np.array(getattr(self, field), dtype=np.float64)
             value.setflags(write=False)
             object.__setattr__(self, field, value)
+        if self.raw_focal is not None:
+            object.__setattr__(self, "raw_focal", tuple(float(v) for v in self.raw_focal))
         self.validate()
 
     def validate(self) -> None:
@@ -56,7 +70,8 @@ class Camera:
             problem = "intrinsics and rotation must be 3x3"
         elif self.translation.shape != (3,):
             problem = "translation must have 3 values"
-        elif not all(np.isfinite(a).all() for a in (self.intrinsics, self.rotation, self.translation)):
+        elif not all(np.isfinite(a).all() for a in (self.intrinsics, self.rotation, self.translation,
+                                                    self.stored_focal)):
             problem = "calibration contains NaN or infinite values"
         elif self.intrinsics[0, 0] <= 0 or self.intrinsics[1, 1] <= 0:
             problem = f"focal length must be positive (fx={self.intrinsics[0, 0]}, fy={self.intrinsics[1, 1]})"
@@ -76,6 +91,31 @@ class Camera:
         return float(self.intrinsics[1, 1])
 
     @property
+    def stored_focal(self) -> tuple[float, float]:
+        """``K[0,0], K[1,1]`` as the dataset stores them (:attr:`raw_focal`, else fx, fy)."""
+        return self.raw_focal if self.raw_focal is not None else (self.fx, self.fy)
+
+    def matches(self, other: Camera) -> bool:
+        """Whether ``other`` is this camera up to calibration noise (the module's tolerances).
+
+        Same name, image size and nominal FOV; centres within POSITION_TOLERANCE_M; rotations within
+        ROTATION_TOLERANCE_RAD of each other; intrinsics (and raw focal entries) within
+        INTRINSICS_TOLERANCE of the largest entry. Compared as values, so -0.0 equals 0.0.
+        """
+        if (self.name, self.width, self.height, self.nominal_fov_deg) != \
+                (other.name, other.width, other.height, other.nominal_fov_deg):
+            return False
+        if (self.raw_focal is None) != (other.raw_focal is None):
+            return False
+        scale = INTRINSICS_TOLERANCE * max(np.abs(self.intrinsics).max(), np.abs(self.stored_focal).max(), 1.0)
+        # ||R1 - R2||_F = 2 sqrt(2) sin(angle / 2) for rotations: well conditioned at tiny angles.
+        angle = 2.0 * np.arcsin(min(1.0, np.linalg.norm(self.rotation - other.rotation) / (2.0 * np.sqrt(2.0))))
+        return bool(np.linalg.norm(self.translation - other.translation) <= POSITION_TOLERANCE_M
+                    and angle <= ROTATION_TOLERANCE_RAD
+                    and np.abs(self.intrinsics - other.intrinsics).max() <= scale
+                    and np.abs(np.subtract(self.stored_focal, other.stored_focal)).max() <= scale)
+
+    @property
     def cx(self) -> float:
         return float(self.intrinsics[0, 2])
 
@@ -91,7 +131,8 @@ class Camera:
         # Pixel centres move with the resize: (c + 0.5) * s - 0.5.
         K[0, 2] = (self.cx + 0.5) * sx - 0.5
         K[1, 2] = (self.cy + 0.5) * sy - 0.5
-        return Camera(self.name, width, height, K, self.rotation, self.translation, self.nominal_fov_deg)
+        return Camera(self.name, width, height, K, self.rotation, self.translation, self.nominal_fov_deg,
+                      self.raw_focal)
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,7 +171,13 @@ class Rig:
             digest.update(f"{cam.name}|{cam.width}|{cam.height}|{cam.nominal_fov_deg!r}|".encode())
             for array in (cam.intrinsics, cam.rotation, cam.translation):
                 digest.update(np.ascontiguousarray(array, dtype="<f8").tobytes())
+            if cam.raw_focal is not None:
+                digest.update(np.asarray(cam.raw_focal, dtype="<f8").tobytes())
         return digest.hexdigest()[:16]
+
+    def matches(self, other: Rig) -> bool:
+        """Whether every camera of ``other`` matches this rig's (:meth:`Camera.matches`)."""
+        return len(self) == len(other) and all(a.matches(b) for a, b in zip(self, other))
 
     @classmethod
     def from_nuscenes(
@@ -162,3 +209,29 @@ class Rig:
                 nominal_fov_deg=NOMINAL_FOV_DEG[index],
             ))
         return cls(tuple(cameras))
+
+
+class RigPool:
+    """One :class:`Rig` object per distinct rig: a rig that :meth:`Rig.matches` one already seen is
+    replaced by that one, so frames whose calibration differs only by noise share one lookup table.
+
+    Matching is within a tolerance, not by rounding to a grid (noise straddling a grid line would
+    split one rig). The first rig seen of a group represents it, so the same frames in the same
+    order always give the same tables.
+    """
+
+    def __init__(self) -> None:
+        self._rigs: list[Rig] = []
+
+    def get(self, rig: Rig) -> Rig:
+        """The pooled rig equal to ``rig`` within tolerance (``rig`` itself if it is new)."""
+        for index, known in enumerate(self._rigs):
+            if known is rig or known.matches(rig):
+                if index:  # frames come scene by scene: keep the last match in front
+                    self._rigs.insert(0, self._rigs.pop(index))
+                return known
+        self._rigs.insert(0, rig)
+        return rig
+
+    def __len__(self) -> int:
+        return len(self._rigs)

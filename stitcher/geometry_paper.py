@@ -41,14 +41,17 @@ def sphere_radii(rig: Rig) -> np.ndarray:
     """R_i = r_i + Delta_i in pixels, shape (6,) (paper eqs. 2-3).
 
     r_i = (W/2) / tan(nominal FOV / 2); Delta_i converts the camera's horizontal offset from the mean
-    camera centre (metres, ego x and y) to pixels with fx, fy and the 5.5 "mm" focal length.
+    camera centre (metres, ego x and y) to pixels with K[0,0], K[1,1] of the intrinsic matrix as
+    stored (``Camera.stored_focal``: fx, fy for a plain K; cx and 0 for DeepAccident's folded one)
+    and the 5.5 "mm" focal length.
     """
     centre = rig.mean_translation
     radii = []
     for cam in rig:
         r = (cam.width / 2.0) / np.tan(np.deg2rad(cam.nominal_fov_deg) / 2.0)
         dx, dy = cam.translation[:2] - centre[:2]
-        radii.append(r + np.hypot(cam.fx * dx / FOCAL_LENGTH_MM, cam.fy * dy / FOCAL_LENGTH_MM))
+        k00, k11 = cam.stored_focal
+        radii.append(r + np.hypot(k00 * dx / FOCAL_LENGTH_MM, k11 * dy / FOCAL_LENGTH_MM))
     return np.asarray(radii)
 
 

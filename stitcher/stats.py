@@ -21,13 +21,11 @@ import numpy as np
 from stitcher.classes import CARLA_TAGS
 from stitcher.errors import DataError
 from stitcher.shards import ShardReader, manifest_shards, read_manifest
-from stitcher.sources.deepaccident import read_bev_image, read_split_file
+from stitcher.sources.deepaccident_layout import DeepAccidentLayout, read_bev_image
 
 PRESENCE_MIN_PIXELS = 2  # the paper: "considered present if at least two pixels belong to that class"
 ALL_SPLITS = "all"
 RAW_DEEPACCIDENT_SPLITS = ("train", "val")  # the splits DeepAccident-360 is built from
-_RAW_BEV_DIR = "BEV_instance_camera"
-_RAW_AGENT = "ego_vehicle"  # OneBEV uses the ego vehicle's frames only (spec/datasets.md section 3)
 _TAG_CHANNEL = 2
 
 
@@ -156,14 +154,6 @@ def raw_tag_pixels(tags: np.ndarray, path: Path) -> np.ndarray:
     return per_tag.astype(np.int64, copy=False)
 
 
-def _raw_scenario_frames(root: Path, scenario_type: str, scenario: str) -> list[Path]:
-    folder = root / scenario_type / _RAW_AGENT / _RAW_BEV_DIR / scenario
-    frames = sorted(folder.glob("*.npz"))
-    if not frames:
-        raise DataError(f"{folder}: no BEV_instance_camera frames (*.npz) for scenario {scenario}")
-    return frames
-
-
 def _raw_frame_pixels(path: Path) -> np.ndarray:
     return raw_tag_pixels(read_bev_image(path)[:, :, _TAG_CHANNEL], path)
 
@@ -180,21 +170,19 @@ def _per_frame(paths: list[Path], workers: int) -> np.ndarray:
 def raw_deepaccident_stats(root: str | Path, split: str = ALL_SPLITS, workers: int = 1) -> DatasetStats:
     """Ratios of all 23 CARLA tags over the raw ego-vehicle BEV images of DeepAccident split(s).
 
-    ``split`` is a split file name under ``root`` (``train``, ``val``, ``test``, ...) or ``"all"`` for
-    the splits DeepAccident-360 is built from (train and val). The whole raw image is counted (not the
-    builder's central 80% crop); a scenario counts as one scene. ``workers`` processes read the images.
+    ``split`` is a DeepAccident split (``train``, ``val``, ``test``, ``mini_train``, ``mini_val``) or
+    ``"all"`` for the splits DeepAccident-360 is built from (train and val). The frames are those the
+    builder uses (``stitcher.sources.deepaccident_layout``); the whole raw image is counted (not the
+    builder's central 80% crop); an accident and a normal twin are two scenes. ``workers`` processes
+    read the images.
     """
-    root = Path(root)
-    if not root.is_dir():
-        raise DataError(f"{root}: DeepAccident root is not a folder")
+    layout = DeepAccidentLayout(root)
     names = list(RAW_DEEPACCIDENT_SPLITS) if split == ALL_SPLITS else [split]
     counts = ClassCounts(CARLA_TAGS)
     splits = {}
     for name in names:
-        scenarios = read_split_file(root / f"{name}.txt")
-        paths = [path for scenario_type, scenario in scenarios
-                 for path in _raw_scenario_frames(root, scenario_type, scenario)]
-        if paths:
-            counts.add(_per_frame(paths, workers))
-        splits[name] = SplitSize(frames=len(paths), scenes=len(set(scenarios)))
+        frames = layout.frames(name)
+        if frames:
+            counts.add(_per_frame([layout.bev_path(frame) for frame in frames], workers))
+        splits[name] = SplitSize(frames=len(frames), scenes=len({frame.scene for frame in frames}))
     return DatasetStats(dataset="deepaccident", counts=counts, splits=splits)

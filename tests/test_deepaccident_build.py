@@ -45,12 +45,13 @@ def build(root: Path, out: Path, *extra: str):
 
 
 def expected_frames(root: Path, split: str) -> list[tuple[str, str, Path]]:
-    """(frame_id, scenario, label file) of a split: split-file order, then the label folder's files."""
+    """(frame_id, scene, label file) of a split: split-file order, then the label folder's files."""
     frames = []
-    for line in (root / f"{split}.txt").read_text().splitlines():
+    listing = root / f"{split}.txt"
+    for line in (listing if listing.is_file() else root / "split_txt_files" / f"{split}.txt").read_text().splitlines():
         scenario_type, scenario = line.split(" ")
         for label in sorted((root / scenario_type / "ego_vehicle" / "label" / scenario).iterdir()):
-            frames.append((f"{scenario_type}-{label.stem}", scenario, label))
+            frames.append((f"{scenario_type}-{label.stem}", f"{scenario_type}/{scenario}", label))
     return frames
 
 
@@ -85,9 +86,9 @@ def check_build(root: Path, out: Path, splits: tuple[str, ...], geometry: str) -
             with h5py.File(out / shard["file"], "r") as h5:
                 assert h5.attrs["dataset"] == "deepaccident-360" and h5.attrs["split"] == split
                 for i, frame_id in enumerate(h5["frame_id"].asstr()[:]):
-                    expected_id, scenario, label = frames[position]
+                    expected_id, scene, label = frames[position]
                     assert (frame_id, h5["scene"].asstr()[i], h5["timestamp"][i]) == \
-                        (expected_id, scenario, int(label.stem.rsplit("_", 1)[1]))
+                        (expected_id, scene, int(label.stem.rsplit("_", 1)[1]))
                     assert h5["bev"][i].dtype == np.uint8
                     np.testing.assert_array_equal(h5["bev"][i], reference_labels(bev_file(label)))
                     pano = decode_panorama(h5["pano"][i].tobytes())
@@ -230,3 +231,22 @@ def test_scenario_without_any_readable_calib_fails_at_planning(broken_root, tmp_
         path.write_bytes(b"")
     result = build(broken_root, tmp_path / "out", "--splits", "val", "--skip-bad")
     assert_fails_naming(result, str(calib_dir))
+
+
+# ---- the authors' stitcher ----------------------------------------------------------------------------
+
+AUTHORS_FRAME = Path(__file__).parent / "data" / "deepaccident-synth-frame"
+
+
+def test_paper_geometry_reproduces_the_authors_stitcher(tmp_path) -> None:
+    """One 1600x900 frame in the real files' calib convention against their deepaccident_stitch.py output."""
+    out = tmp_path / "out"
+    result = build(AUTHORS_FRAME / "root", out, "--geometry", "paper", "--codec", "png", "--splits", "train")
+    assert result.exit_code == 0, result.output
+    with h5py.File(out / "train/shard-00000.h5") as h5:
+        assert list(h5["frame_id"].asstr()[:]) == ["type1_subtype1_accident-Town03_type001_subtype0001_scenario00001_001"]
+        ours = decode_panorama(h5["pano"][0].tobytes()).astype(np.float64)
+    reference = cv2.imread(str(AUTHORS_FRAME / "reference_pano.webp")).astype(np.float64)
+    mse = np.mean((ours - reference) ** 2)
+    assert 10 * np.log10(255.0 ** 2 / max(mse, 1e-12)) >= 40.0
+    assert np.mean(np.abs(ours - reference)) <= 1.0

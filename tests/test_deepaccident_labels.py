@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
 from stitcher.errors import DataError
-from stitcher.sources.deepaccident import bev_labels, read_bev_image
+from stitcher.sources.deepaccident import bev_labels
+from stitcher.sources.deepaccident_layout import read_bev_image
 
 
 def reference_labels(data: np.ndarray) -> np.ndarray:

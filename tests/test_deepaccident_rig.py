@@ -174,8 +174,13 @@ def test_paper_rig_is_the_authors_input(folded: bool) -> None:
         np.testing.assert_array_equal(camera.rotation, calib[f"lidar_to_{name}"][:3, :3])
         np.testing.assert_array_equal(camera.translation, calib[f"lidar_to_{name}"][:3, 3])
         assert camera.nominal_fov_deg == (110.0 if name == "Camera_Back" else 70.0)
-        # fx, fy: the stored K itself when plain, its K factor when the axis swap is folded in.
+        # K: the stored K itself when plain, its K factor when the axis swap is folded in; the radius
+        # offset reads the stored K[0,0], K[1,1] as they are (cx and 0 when folded), as the authors do.
         np.testing.assert_allclose(camera.intrinsics, pinhole(camera.nominal_fov_deg), rtol=1e-12)
+        stored = calib[f"intrinsic_{name}"]
+        assert camera.stored_focal == (stored[0, 0], stored[1, 1])
+        if folded:
+            assert camera.stored_focal == (camera.cx, 0.0)
     if folded:  # lidar->camera rotations in UE axes: the paper's yaw offsets are the mounting yaws, + = right
         yaw, pitch, roll = (np.degrees(a) for a in euler_offsets(rig))
         np.testing.assert_allclose(yaw, [YAWS_RIGHT_DEG[n] for n in DEEPACCIDENT_CAMERAS], atol=1e-9)

@@ -218,11 +218,14 @@ SCENARIO_TYPE, SCENARIO = "type1_subtype1_accident", "Town03_type001_subtype0001
 
 
 def write_raw_tree(root: Path, images: list[np.ndarray]) -> Path:
-    """A DeepAccident root with one train scenario whose ego vehicle has these BEV images."""
-    folder = root / SCENARIO_TYPE / "ego_vehicle" / "BEV_instance_camera" / SCENARIO
+    """A DeepAccident root with one train scenario whose ego vehicle has these BEV images (and the
+    label files that make them frames)."""
+    folder, labels = (root / SCENARIO_TYPE / "ego_vehicle" / name / SCENARIO for name in ("BEV_instance_camera", "label"))
     folder.mkdir(parents=True)
+    labels.mkdir(parents=True)
     for k, image in enumerate(images, start=1):
         np.savez_compressed(folder / f"{SCENARIO}_{k:03d}.npz", data=image)
+        (labels / f"{SCENARIO}_{k:03d}.txt").write_text("0.0 0.0\n")
     (root / "train.txt").write_text(f"{SCENARIO_TYPE} {SCENARIO}\n")
     return folder
 
@@ -276,6 +279,7 @@ def test_raw_errors_name_the_file(tmp_path):
     bad = raw_tags()[0]
     bad[0, 0] = 25  # a tag of CARLA >= 0.9.14's numbering
     np.savez(folder / f"{SCENARIO}_003.npz", data=raw_image(bad))
+    (folder.parents[1] / "label" / SCENARIO / f"{SCENARIO}_003.txt").write_text("0.0 0.0\n")
     with pytest.raises(DataError, match=r"_003\.npz.*\[25\]"):
         raw_deepaccident_stats(tmp_path, "train")
     npz = folder / f"{SCENARIO}_003.npz"

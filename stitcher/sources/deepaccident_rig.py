@@ -99,22 +99,22 @@ def decompose_projection(projection: np.ndarray, camera: str) -> tuple[np.ndarra
 def paper_rig(calib: Mapping[str, np.ndarray], image_sizes: Sequence[tuple[int, int]]) -> Rig:
     """The authors' stitcher inputs: rotation and translation of ``lidar_to_Camera_*`` as they are.
 
-    The paper geometry reads only fx, fy of the intrinsics (for Delta_i). The authors take them as
-    K[0,0], K[1,1] of the stored matrix; when the UE -> optical swap is folded into it those entries
-    are cx and 0 (not focal lengths, and a zero focal length is no camera), so fx, fy come from the
-    K factor of the stored matrix (its RQ decomposition), which is the stored matrix itself when it
-    is a plain pinhole K. ``image_sizes``: (width, height) per camera, C1..C6.
+    The paper geometry reads the intrinsics only for Delta_i, as K[0,0], K[1,1] of the stored matrix;
+    when the UE -> optical swap is folded into it (the real files) those entries are cx and 0, and
+    that is what the authors' stitcher uses, so they are kept raw (``Camera.raw_focal``). The
+    camera's K is the K factor of the stored matrix (its RQ decomposition; the stored matrix itself
+    when it is a plain pinhole K). ``image_sizes``: (width, height) per camera, C1..C6.
     """
     cameras = []
     for index, (name, (width, height)) in enumerate(zip(DEEPACCIDENT_CAMERAS, image_sizes)):
         extrinsic_key, intrinsic_key = calib_keys(name)
-        extrinsic = calib[extrinsic_key]
+        extrinsic, stored = calib[extrinsic_key], calib[intrinsic_key]
         try:
-            K, _ = rq(calib[intrinsic_key])
+            K, _ = rq(stored)
         except ValueError:
             raise CalibrationError(f"camera {name}: {intrinsic_key} is singular") from None
         cameras.append(Camera(name, width, height, K / K[2, 2], extrinsic[:3, :3], extrinsic[:3, 3],
-                              NOMINAL_FOV_DEG[index]))
+                              NOMINAL_FOV_DEG[index], raw_focal=(stored[0, 0], stored[1, 1])))
     return Rig(tuple(cameras))
 
 

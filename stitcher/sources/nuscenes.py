@@ -22,7 +22,7 @@ from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
-from stitcher.camera import Rig
+from stitcher.camera import Rig, RigPool
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.errors import BadFrameError, DataError
 from stitcher.sources.base import DataSource, FrameRef
@@ -101,7 +101,7 @@ class _RigPool:
 
     def __init__(self) -> None:
         self._by_tokens: dict[tuple, Rig] = {}
-        self._by_fingerprint: dict[str, Rig] = {}
+        self._distinct = RigPool()
 
     def get(self, nusc, cameras: Sequence[Mapping[str, Any]]) -> Rig:
         """The rig of six camera ``sample_data`` records (C1..C6), from their calibrated_sensor rows."""
@@ -112,7 +112,7 @@ class _RigPool:
             sizes = {c: (sd["width"], sd["height"]) for c, sd in zip(NUSCENES_CAMERAS, cameras)}
             rig = Rig.from_nuscenes(records, sizes)
             # Scenes of one log repeat the same calibration under new tokens: share one object.
-            self._by_tokens[key] = self._by_fingerprint.setdefault(rig.fingerprint(), rig)
+            self._by_tokens[key] = self._distinct.get(rig)
         return self._by_tokens[key]
 
 

@@ -27,6 +27,7 @@ from pyquaternion import Quaternion
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS, NUSCENES_CLASSES
 from stitcher.errors import DataError, OneBevError
 from stitcher.palette import bev_to_screen, colorize, palette
+from stitcher.sources.deepaccident_layout import DeepAccidentLayout, read_bev_image
 from stitcher.synth.deepaccident import BEV_RESOLUTION_M
 from stitcher.synth.files import write_image
 
@@ -205,32 +206,24 @@ def nuscenes_contact_sheet(root: str | Path, version: str, tile_width: int = TIL
 
 
 def deepaccident_contact_sheet(root: str | Path, tile_width: int = TILE_WIDTH) -> tuple[np.ndarray, SheetLayout]:
-    """The sheet of frame 001 of the first scenario listed in a DeepAccident root's split files.
+    """The sheet of the first frame of the first scenario listed in a DeepAccident root's split files.
 
     The map panel is the frame's ``BEV_instance_camera`` tag image (channel 2) in CARLA colours; the
     legend lists the tags it contains.
     """
-    root = Path(root)
-    listed = [line.split() for split in ("train", "val", "test") if (root / f"{split}.txt").is_file()
-              for line in (root / f"{split}.txt").read_text().splitlines() if line.strip()]
-    if not listed or len(listed[0]) != 2:
-        raise DataError(f"{root}: no '<scenario_type> <scenario>' line in train.txt, val.txt or test.txt")
-    scenario_type, scenario = listed[0]
-    agent, frame = root / scenario_type / "ego_vehicle", f"{scenario}_001"
-    images = [_read_jpeg(agent / camera / scenario / f"{frame}.jpg") for camera in DEEPACCIDENT_CAMERAS]
-    bev_path = agent / "BEV_instance_camera" / scenario / f"{frame}.npz"
-    try:
-        with np.load(bev_path) as npz:
-            tags = np.asarray(npz["data"])[..., 2]
-    except (OSError, KeyError, ValueError, IndexError) as exc:
-        raise DataError(f"{bev_path}: not a BEV_instance_camera npz with an HxWx3+ 'data' array") from exc
+    layout = DeepAccidentLayout(root)
+    first = next((frame for split in layout.splits() for frame in layout.frames(split, limit=1)), None)
+    if first is None:
+        raise DataError(f"{layout.root}: no frame of a scenario listed in its split files")
+    images = [_read_jpeg(Path(path)) for path in layout.image_paths(first)]
+    tags = read_bev_image(layout.bev_path(first))[..., 2]
     colours = palette("deepaccident")
     present = [int(t) for t in np.unique(tags) if t < len(CARLA_TAGS)]
     side_m = tags.shape[0] * BEV_RESOLUTION_M
     known = np.where(tags < len(colours), tags, 0)  # a tag beyond CARLA's 23 shows as unlabelled
     return compose(images, DEEPACCIDENT_CAMERAS, colours[known],
                    [(f"{t} {CARLA_TAGS[t]}", tuple(colours[t])) for t in present],
-                   f"DeepAccident  {scenario_type}  {frame}",
+                   f"DeepAccident  {first.scenario_type}  {first.stem}",
                    f"BEV_instance_camera tags {side_m:.0f} m x {side_m:.0f} m, forward up", tile_width)
 
 
