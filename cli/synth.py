@@ -107,12 +107,17 @@ def nuscenes(out, seed, version, scenes, frames_per_scene, image_size, gt_pano, 
 @click.option("--image-size", default="1600x900", show_default=True, callback=_image_size, help="Camera WxH pixels.")
 @click.option("--bev-size", default=1200, show_default=True, type=click.IntRange(min=10),
               help="BEV_instance_camera side in pixels (0.1 m each).")
+@click.option("--as-shipped", is_flag=True,
+              help="Lay the root out as the download is: split_txt_files/, 3-channel BEV, float32 per-frame "
+                   "calibration, accident/normal twins of every scenario.")
 @_PREVIEW
-def deepaccident(out, seed, n_train, n_val, n_test, frames_per_scenario, image_size, bev_size, preview) -> None:
+def deepaccident(out, seed, n_train, n_val, n_test, frames_per_scenario, image_size, bev_size, as_shipped,
+                 preview) -> None:
     """A DeepAccident-format root (ego_vehicle cameras, calib, labels, BEV_instance_camera)."""
     from stitcher.synth.contact_sheet import deepaccident_contact_sheet
     from stitcher.synth.deepaccident import make_deepaccident
 
     counts = {"train": n_train, "val": n_val, **({"test": n_test} if n_test else {})}
     _run(make_deepaccident, "frame", preview, lambda: deepaccident_contact_sheet(out)[0], out_dir=out, seed=seed,
-         scenarios_per_split=counts, frames_per_scenario=frames_per_scenario, image_size=image_size, bev_size=bev_size)
+         scenarios_per_split=counts, frames_per_scenario=frames_per_scenario, image_size=image_size, bev_size=bev_size,
+         as_shipped=as_shipped)

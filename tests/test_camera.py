@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from stitcher.camera import Camera, Rig
+from stitcher.camera import Camera, Rig, RigPool
 from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.errors import CalibrationError
 
@@ -85,3 +85,65 @@ def test_scaling_keeps_the_viewing_ray_of_every_pixel_edge(width, height):
         su = (u + 0.5) * width / cam.width - 0.5
         sv = (v + 0.5) * height / cam.height - 0.5
         np.testing.assert_allclose(np.linalg.solve(scaled.intrinsics, [su, sv, 1.0]), ray, rtol=1e-9, atol=1e-12)
+
+
+# ---- one rig up to calibration noise -------------------------------------------------------------------
+
+def _rotation(axis, angle: float) -> np.ndarray:
+    """Rodrigues: the rotation by ``angle`` radians about ``axis``."""
+    k = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
+def _rig(shift=np.zeros(3), turn=np.eye(3), k_scale: float = 1.0, camera: int = 3) -> Rig:
+    """Six cameras yawed 60 degrees apart, half a metre out; camera ``camera`` moved by ``shift``, ``turn``."""
+    cameras = []
+    for i in range(6):
+        rotation = _rotation([0, 0, 1], np.pi / 3 * i) @ np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0.0]])
+        translation = 0.5 * np.array([np.cos(np.pi / 3 * i), np.sin(np.pi / 3 * i), 3.0])
+        intrinsics = np.array([[1142.5, 0, 800], [0, 1142.5, 450], [0, 0, 1.0]])
+        if i == camera:
+            rotation, translation, intrinsics = turn @ rotation, translation + shift, intrinsics * [[k_scale], [k_scale], [1]]
+        cameras.append(_camera(name=f"C{i}", width=1600, height=900, intrinsics=intrinsics, rotation=rotation,
+                               translation=translation))
+    return Rig(tuple(cameras))
+
+
+_unit = st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 1e-3)
+
+
+@given(direction=_unit, axis=_unit, metres=st.floats(0, 0.9e-4), radians=st.floats(0, 0.9e-5),
+       k_scale=st.floats(1 - 0.8e-5, 1 + 0.8e-5), camera=st.integers(0, 5))
+def test_rigs_within_tolerance_are_one_rig(direction, axis, metres, radians, k_scale, camera):
+    shift = metres * np.asarray(direction) / np.linalg.norm(direction)
+    jittered = _rig(shift, _rotation(axis, radians), k_scale, camera)
+    assert jittered.matches(_rig()) and _rig().matches(jittered)
+
+
+@given(direction=_unit, axis=_unit, camera=st.integers(0, 5),
+       change=st.sampled_from(["position", "rotation", "intrinsics"]))
+def test_rigs_beyond_tolerance_are_different_rigs(direction, axis, camera, change):
+    other = {"position": lambda: _rig(shift=1.5e-4 * np.asarray(direction) / np.linalg.norm(direction), camera=camera),
+             "rotation": lambda: _rig(turn=_rotation(axis, 1.5e-5), camera=camera),
+             "intrinsics": lambda: _rig(k_scale=1 + 3e-5, camera=camera)}[change]()
+    assert not other.matches(_rig()) and not _rig().matches(other)
+
+
+def test_negative_zero_and_values_straddling_a_grid_line_are_one_rig():
+    signed = _camera(translation=np.array([-0.0, 0.0, 0.0])), _camera(translation=np.array([0.0, -0.0, 0.0]))
+    assert Rig((signed[0],) * 6).fingerprint() != Rig((signed[1],) * 6).fingerprint()  # different bytes
+    assert signed[0].matches(signed[1])
+    # 0.00049999 and 0.00050001 m round to different 1e-3 m cells but are 2e-8 m apart.
+    assert _camera(translation=np.array([4.9999e-4, 0, 0])).matches(_camera(translation=np.array([5.0001e-4, 0, 0])))
+    assert not _camera(name="CAM_Y").matches(_camera()) and not _camera(width=161).matches(_camera())
+
+
+def test_rig_pool_keeps_the_first_rig_of_each_group():
+    pool = RigPool()
+    first = _rig()
+    assert pool.get(first) is first
+    assert pool.get(_rig(shift=np.array([3e-5, 0, 0]))) is first
+    moved = _rig(shift=np.array([0.01, 0, 0]))
+    assert pool.get(moved) is moved and pool.get(_rig(shift=np.array([0.01, 2e-5, 0]))) is moved
+    assert pool.get(_rig(shift=np.array([-2e-5, 0, 0]))) is first and len(pool) == 2

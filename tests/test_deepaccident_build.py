@@ -19,9 +19,12 @@ from click.testing import CliRunner
 
 from build_checks import assert_fails_naming
 from cli.build import main
+from cli.synth import main as synth_main
 from stitcher.classes import DEEPACCIDENT_CAMERAS, DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
 from stitcher.codec import decode_panorama
 from stitcher.shards import file_sha256, read_manifest
+from stitcher.sources.deepaccident import DeepAccidentSource
+from stitcher.stats import raw_deepaccident_stats
 from stitcher.synth import make_deepaccident
 
 SCENARIOS = {"train": 2, "val": 1, "test": 1}
@@ -250,3 +253,81 @@ def test_paper_geometry_reproduces_the_authors_stitcher(tmp_path) -> None:
     mse = np.mean((ours - reference) ** 2)
     assert 10 * np.log10(255.0 ** 2 / max(mse, 1e-12)) >= 40.0
     assert np.mean(np.abs(ours - reference)) <= 1.0
+
+
+# ---- the root as the download ships it ----------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def shipped_root(tmp_path_factory) -> Path:
+    """``onebev-synth deepaccident --as-shipped``: split_txt_files/, 3-channel BEV, float32 jittered calib, twins."""
+    root = tmp_path_factory.mktemp("deepaccident-shipped") / "DeepAccident_data"
+    result = CliRunner().invoke(synth_main, ["deepaccident", "--out", str(root), "--as-shipped", "--train", "1",
+                                             "--val", "1", "--frames-per-scenario", str(FRAMES),
+                                             "--image-size", "320x180", "--bev-size", "305"])
+    assert result.exit_code == 0, result.output
+    return root
+
+
+def calibs(root: Path) -> list[dict]:
+    return [pickle.loads(p.read_bytes()) for p in sorted(root.glob("*/ego_vehicle/calib/*/*.pkl"))]
+
+
+def test_shipped_root_is_the_download_layout(shipped_root) -> None:
+    assert sorted(p.name for p in shipped_root.glob("*.txt")) == []
+    assert sorted(p.name for p in (shipped_root / "split_txt_files").iterdir()) == ["train.txt", "val.txt"]
+    lines = (shipped_root / "split_txt_files" / "train.txt").read_text().split()
+    assert lines[1] == lines[3] and {lines[0], lines[2]} == {"type1_subtype1_accident", "type1_subtype1_normal"}
+    assert all(np.load(p)["data"].shape == (305, 305, 3) for p in shipped_root.glob("*/ego_vehicle/BEV*/*/*.npz"))
+    values = calibs(shipped_root)
+    assert all(v.dtype == np.float32 for calib in values for v in calib.values())
+    extrinsics = np.stack([calib["lidar_to_Camera_Front"] for calib in values]).astype(np.float64)
+    spread = np.abs(extrinsics - extrinsics[0]).max(axis=0)
+    assert 1e-7 < spread[:3, 3].max() < 1e-4  # the same mounting, jittered as recomputed per frame
+
+
+def test_shipped_root_builds_with_twin_scenes_and_one_table(shipped_root, tmp_path) -> None:
+    out = tmp_path / "out"
+    result = build(shipped_root, out)
+    assert result.exit_code == 0, result.output
+    assert "1 distinct camera rigs" in result.output
+    manifest = read_manifest(out)
+    assert manifest["source"]["rigs"] == 1
+    planned = DeepAccidentSource(shipped_root).plan(["train", "val"])
+    assert len({id(frame.rig) for frames in planned.values() for frame in frames}) == 1  # one table
+    raw = raw_deepaccident_stats(shipped_root)  # the statistics read the same frames and scenes
+    for split in ("train", "val"):
+        frames = expected_frames(shipped_root, split)
+        entry = manifest["splits"][split]
+        assert entry["frames"] == len(frames) == 2 * FRAMES and entry["scenes"] == 2
+        assert (raw.splits[split].frames, raw.splits[split].scenes) == (entry["frames"], entry["scenes"])
+        with h5py.File(out / entry["shards"][0]["file"]) as h5:
+            scenes = set(h5["scene"].asstr()[:])
+            _, scene, label = frames[0]
+            assert scene in scenes and h5["frame_id"].asstr()[0] == frames[0][0]
+            np.testing.assert_array_equal(h5["bev"][0], reference_labels(bev_file(label)))
+
+
+def test_a_really_different_rig_gets_its_own_table(shipped_root, tmp_path) -> None:
+    root = tmp_path / "root"
+    shutil.copytree(shipped_root, root)
+    path = frame_file(expected_frames(root, "train")[-1][2], "calib", ".pkl")  # the normal twin's last frame
+    calib = pickle.loads(path.read_bytes())
+    calib["lidar_to_Camera_Front"][0, 3] += np.float32(0.01)  # the front camera 1 cm further back
+    path.write_bytes(pickle.dumps(calib))
+    out = tmp_path / "out"
+    result = build(root, out, "--splits", "train")
+    assert result.exit_code == 0, result.output
+    assert read_manifest(out)["source"]["rigs"] == 2, result.output
+
+
+def test_split_files_looked_for_in_both_places(shipped_root, tmp_path) -> None:
+    result = build(shipped_root, tmp_path / "out", "--splits", "mini_train")
+    assert_fails_naming(result, str(shipped_root / "train_mini.txt"))
+    assert str(shipped_root / "split_txt_files" / "train_mini.txt") in result.output
+    root = tmp_path / "root"
+    shutil.copytree(shipped_root, root)
+    (root / "split_txt_files" / "val.txt").rename(root / "val.txt")  # where the official code expects it
+    (root / "split_txt_files" / "train.txt").unlink()
+    assert_fails_naming(build(root, tmp_path / "out"), f"{root / 'train.txt'}: missing DeepAccident split file "
+                                                       f"(also looked for {root / 'split_txt_files' / 'train.txt'})")
+    assert build(root, tmp_path / "out", "--splits", "val").exit_code == 0

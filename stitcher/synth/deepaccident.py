@@ -13,6 +13,13 @@ axis swap P folded in, so pixel ~ intrinsic @ lidar_to_Camera[:3] @ [p, 1].
 BEV_instance_camera ``data``: (bev_size, bev_size, 4) uint8 BGRA seen from above at 0.1 m/px,
 centred on the ego, forward up (row 0 = bev_size/20 m ahead), the ego's left on the left;
 channel 2 = CARLA semantic tag (old numbering), channels 0-1 = vehicle instance id (low, high byte).
+
+``as_shipped`` writes the root as the DeepAccident download is laid out instead (spec/datasets.md
+section 3): split files in ``split_txt_files/``, BEV images with 3 channels (BGR), calibration
+recomputed for every frame in float32 from world transforms (so it jitters from frame to frame, as
+the real files do; taken about the town's centre, since CARLA towns lie within a few hundred metres
+of their origin), and every scenario written twice, as an ``..._accident`` and a ``..._normal`` twin
+of the same name (the twin drives a little further along the route).
 """
 
 from __future__ import annotations
@@ -48,6 +55,8 @@ CAMERA_YAW_DEG = {"Camera_Back": 180.0, "Camera_BackLeft": -110.0, "Camera_Front
 CAMERA_FOV_DEG = {name: (110.0 if name == "Camera_Back" else 70.0) for name in DEEPACCIDENT_CAMERAS}
 CAMERA_MOUNT_M = (1.2, 0.6, 1.7)  # half length and half width of the mounting ellipse, height
 LIDAR_HEIGHT_M = 1.9
+SPLIT_FOLDER_AS_SHIPPED = "split_txt_files"
+TWIN_OFFSET_M = 15.0  # how much further along the route a normal twin starts than its accident twin
 FLIP_Y = np.diag([1.0, -1.0, 1.0])  # right-handed <-> left-handed (UE / CARLA) coordinates
 UE_TO_OPTICAL = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
@@ -100,9 +109,25 @@ def bev_image(pose: Pose, tags, ids, size: int) -> np.ndarray:
     return image
 
 
+def jittered(matrix: np.ndarray) -> np.ndarray:
+    """A matrix as a float32 file stores it."""
+    return matrix.astype(np.float32)
+
+
+def shipped_lidar_to_camera(ego_to_town: np.ndarray, camera_to_ego: np.ndarray, lidar_to_ego: np.ndarray
+                            ) -> np.ndarray:
+    """``inv(T_town_camera) @ T_town_lidar`` computed in float32, as the real files are recomputed per frame."""
+    town_camera = jittered(ego_to_town) @ jittered(camera_to_ego)
+    town_lidar = jittered(ego_to_town) @ jittered(lidar_to_ego)
+    return np.linalg.inv(town_camera) @ town_lidar
+
+
 class _ScenarioWriter:
-    def __init__(self, out: Path, world: World, image_size: tuple[int, int], bev_size: int):
+    def __init__(self, out: Path, world: World, image_size: tuple[int, int], bev_size: int, as_shipped: bool):
         self.out, self.world, self.image_size, self.bev_size = out, world, image_size, bev_size
+        self.as_shipped = as_shipped
+        xmin, ymin, xmax, ymax = world.bounds
+        self.town_centre = FLIP_Y @ np.array([(xmin + xmax) / 2, (ymin + ymax) / 2, 0.0])  # CARLA axes
         self.caster = Scene(world)
         self.tags, self.ids = top_view_rasters(world, self.caster.ground)
         self.cameras = {name: camera_calibration(name, image_size) for name in DEEPACCIDENT_CAMERAS}
@@ -114,22 +139,35 @@ class _ScenarioWriter:
         for k in range(frames):
             pose = self.world.pose_at(start_m + SPEED_MPS * k / FRAME_RATE_HZ)
             frame = f"{name}_{k + 1:03d}"
-            calib: dict[str, np.ndarray] = {"ego_to_world": ego_to_world(pose), "lidar_to_ego": self.lidar_to_ego.copy()}
-            for camera_name, (camera_to_ego, intrinsic, camera) in self.cameras.items():
-                calib[f"lidar_to_Camera_{camera_name[7:]}"] = np.linalg.inv(camera_to_ego) @ self.lidar_to_ego
-                calib[f"intrinsic_Camera_{camera_name[7:]}"] = intrinsic.copy()
+            calib = self._calib(pose)
+            for camera_name, (_, _, camera) in self.cameras.items():
                 write_image(base / camera_name / name / f"{frame}.jpg", render_camera(self.caster, camera, pose))
             write_pickle(base / "calib" / name / f"{frame}.pkl", calib)
             lidar_rh = _rigid(pose.rotation, pose.to_global([0.0, 0.0, LIDAR_HEIGHT_M]))
             points = render_lidar(self.caster, lidar_rh)[:, :4] * np.array([1.0, -1.0, 1.0, 1.0], np.float32)
             write_npz(base / "lidar01" / name / f"{frame}.npz", data=points)
             write_bytes(base / "label" / name / f"{frame}.txt", self._label(pose, calib, points).encode())
+            bev = bev_image(pose, self.tags, self.ids, self.bev_size)
             write_npz(base / "BEV_instance_camera" / name / f"{frame}.npz",
-                      data=bev_image(pose, self.tags, self.ids, self.bev_size))
+                      data=np.ascontiguousarray(bev[..., :3]) if self.as_shipped else bev)
             on_frame()
         meta = (f"ClearNoon 0 car 1 car 0.0 same front_side {frames}\n colliding agents: none\n"
                 f" road_type: four-way junction\n ego_vehicle_direction: straight\n")
         write_bytes(self.out / scenario_type / "meta" / f"{name}.txt", meta.encode())
+
+    def _calib(self, pose: Pose) -> dict[str, np.ndarray]:
+        """The calib dict of a frame: exact float64, or as shipped (float32, recomputed from the town frame)."""
+        calib: dict[str, np.ndarray] = {"ego_to_world": ego_to_world(pose), "lidar_to_ego": self.lidar_to_ego.copy()}
+        ego_to_town = calib["ego_to_world"].copy()
+        ego_to_town[:3, 3] -= self.town_centre
+        for camera_name, (camera_to_ego, intrinsic, _) in self.cameras.items():
+            if self.as_shipped:
+                extrinsic = shipped_lidar_to_camera(ego_to_town, camera_to_ego, self.lidar_to_ego)
+            else:
+                extrinsic = np.linalg.inv(camera_to_ego) @ self.lidar_to_ego
+            calib[f"lidar_to_Camera_{camera_name[7:]}"] = extrinsic
+            calib[f"intrinsic_Camera_{camera_name[7:]}"] = intrinsic.copy()
+        return {key: jittered(value) for key, value in calib.items()} if self.as_shipped else calib
 
     def _label(self, pose: Pose, calib: Mapping[str, np.ndarray], points: np.ndarray) -> str:
         """Line 0: ego velocity (CARLA world m/s); then the parked cars within range, in the lidar frame."""
@@ -154,7 +192,7 @@ class _ScenarioWriter:
 def make_deepaccident(out_dir: str | Path, *, seed: int = 0,
                       scenarios_per_split: Mapping[str, int] | None = None, frames_per_scenario: int = 6,
                       image_size: tuple[int, int] = (1600, 900), bev_size: int = 1200,
-                      progress: Progress | None = None) -> dict[str, Any]:
+                      as_shipped: bool = False, progress: Progress | None = None) -> dict[str, Any]:
     """Synthesise a DeepAccident-format root in ``out_dir`` (ego_vehicle agent only).
 
     Args:
@@ -162,10 +200,13 @@ def make_deepaccident(out_dir: str | Path, *, seed: int = 0,
         frames_per_scenario: frames per scenario, numbered ``_001`` on, 10 Hz.
         image_size: camera (width, height), pixels.
         bev_size: side of the square BEV image in pixels (0.1 m each).
+        as_shipped: lay the root out as the download is (module docstring): split files in
+            ``split_txt_files/``, 3-channel BEV, float32 per-frame calibration, accident/normal twins.
         progress: called as ``progress(frames_done, frames_total)`` after every frame.
 
     Returns:
-        ``{"root", "scenarios", "frames", "splits": {split: [scenario, ...]}}``.
+        ``{"root", "scenarios", "frames", "splits": {split: [scenario, ...]}}`` (twins are two
+        scenarios of one name).
     """
     splits = dict(scenarios_per_split or {"train": 2, "val": 1})
     if any(n < 0 for n in splits.values()) or not sum(splits.values()):
@@ -176,10 +217,11 @@ def make_deepaccident(out_dir: str | Path, *, seed: int = 0,
         raise OneBevError("--image-size/--bev-size: images need at least 8 pixels a side, BEV at least 10")
     out = Path(out_dir)
     world = make_world(WORLD_LOCATION, seed)
-    writer = _ScenarioWriter(out, world, tuple(image_size), bev_size)
-    total = sum(splits.values()) * frames_per_scenario
+    writer = _ScenarioWriter(out, world, tuple(image_size), bev_size, as_shipped)
+    twins = 2 if as_shipped else 1
+    total = sum(splits.values()) * frames_per_scenario * twins
     done, listing, index = 0, {}, 0
-    span = (frames_per_scenario - 1) * SPEED_MPS / FRAME_RATE_HZ
+    span = (frames_per_scenario - 1) * SPEED_MPS / FRAME_RATE_HZ + (TWIN_OFFSET_M if as_shipped else 0.0)
     usable = world.route.length - 120.0 - span
     for split, count in splits.items():
         listing[split] = []
@@ -195,9 +237,15 @@ def make_deepaccident(out_dir: str | Path, *, seed: int = 0,
                 if progress is not None:
                     progress(done, total)
 
-            writer.scenario(scenario_type, name, start, frames_per_scenario, on_frame)
-            listing[split].append((scenario_type, name))
+            written = [(scenario_type, start)]
+            if as_shipped:  # the same scenario name under the accident and the normal type folder
+                kind = scenario_type.rsplit("_", 1)[0]
+                written = [(f"{kind}_accident", start), (f"{kind}_normal", start + TWIN_OFFSET_M)]
+            for twin_type, twin_start in written:
+                writer.scenario(twin_type, name, twin_start, frames_per_scenario, on_frame)
+                listing[split].append((twin_type, name))
             index += 1
-        write_bytes(out / f"{split}.txt", "".join(f"{t} {n}\n" for t, n in listing[split]).encode())
-    return {"root": str(out), "scenarios": index, "frames": done,
+        split_file = (out / SPLIT_FOLDER_AS_SHIPPED if as_shipped else out) / f"{split}.txt"
+        write_bytes(split_file, "".join(f"{t} {n}\n" for t, n in listing[split]).encode())
+    return {"root": str(out), "scenarios": index * twins, "frames": done,
             "splits": {split: [n for _, n in entries] for split, entries in listing.items()}}
