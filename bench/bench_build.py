@@ -63,11 +63,11 @@ def stitch_floor(source: DataSource, cache_dir: Path, repeats: int) -> tuple[flo
     return wall / len(frames) * 1000.0, cpu / len(frames) * 1000.0
 
 
-def timed_build(source: DataSource, out: Path, cache_dir: Path, workers: int) -> dict[str, float]:
+def timed_build(source: DataSource, out: Path, cache_dir: Path, workers: int, shard_size: int = 4) -> dict[str, float]:
     """One whole build: frames, wall s, frames/s (whole and steady), this process's CPU ms/frame (whole, steady)."""
     stamps: list[tuple[float, float]] = []
     wall, cpu = time.perf_counter(), time.process_time()
-    options = BuildOptions(workers=workers, shard_size=4, cache_dir=cache_dir)
+    options = BuildOptions(workers=workers, shard_size=shard_size, cache_dir=cache_dir)
     summary = run_build(prepare_build(source, out, options=options),
                         progress=lambda built, skipped: stamps.append((time.perf_counter(), time.process_time())))
     wall, cpu, frames = time.perf_counter() - wall, time.process_time() - cpu, summary.built_frames
