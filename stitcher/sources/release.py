@@ -193,7 +193,8 @@ class ReleaseSource(DataSource):
             raise BadFrameError(frame.frame_id, f"{path}: missing label file") from None
         except OSError as error:
             raise BadFrameError(frame.frame_id, f"{path}: not a readable HDF5 file ({error})") from None
-        if labels.dtype != np.bool_ and (labels.min() < 0 or labels.max() > 1):
+        # One pass: seen as unsigned, a negative value is huge, so the maximum alone tells 0/1 labels.
+        if labels.dtype != np.bool_ and labels.view(f"u{labels.dtype.itemsize}").max(initial=0) > 1:
             raise BadFrameError(frame.frame_id, f"{path}: label values must be 0 or 1, found "
                                                 f"{labels.min()}..{labels.max()}")
         return labels.astype(np.uint8)
