@@ -2,26 +2,24 @@
 
 The file is a Swin-style training dict (``model``, ``optimizer``, ..., ``config``) whose ``config`` is a
 pickled yacs ``CfgNode``, which torch's weights-only loader refuses. It is read with a restricted
-unpickler instead: tensor rebuilding and plain containers resolve normally, every other global the
-file names (``CfgNode`` included) becomes an inert stand-in, so neither yacs nor code from the file
-runs. Matching is strict: every backbone tensor must come from the file except the output norms, which
+unpickler instead (``onebev_model.safe_torch_load``): tensor rebuilding and plain containers resolve
+normally, every other global the file names (``CfgNode`` included) becomes an inert stand-in, so neither
+yacs nor code from the file runs. Matching is strict: every backbone tensor must come from the file except the output norms, which
 the classifier checkpoint cannot have; the classifier's final norm and head are dropped; anything else
 fails, listing the keys.
 """
 
 from __future__ import annotations
 
-import codecs
 import pickle
 import re
-import types
-from collections import OrderedDict
 from dataclasses import dataclass
 from os import PathLike
 
 import torch
 
 from onebev_model.model import OneBEV
+from onebev_model.safe_torch_load import restricted_torch_load
 from stitcher.errors import OneBevError
 
 # Old (VMamba v0 code) and new (current VMamba / OneBEV) names -> ours; first match wins.
@@ -46,65 +44,6 @@ class CheckpointError(OneBevError, ValueError):
     """A checkpoint file cannot be read or does not fit the model; the message names the file and keys."""
 
 
-class _Opaque(dict):
-    """What any global the file names outside the allow-list becomes: accepts arguments, items and state.
-
-    A dict so that pickled dict subclasses such as yacs' ``CfgNode`` still take their items; it never
-    calls anything from the file.
-    """
-
-    def __init__(self, *args: object, **kwargs: object):
-        super().__init__()
-
-    def __call__(self, *args: object, **kwargs: object) -> _Opaque:
-        """Stand in for a function too (``getattr(cls, name)(...)`` chains): return another stand-in."""
-        return _Opaque()
-
-    def __setstate__(self, state: object) -> None:
-        """Ignore the pickled attributes."""
-
-    def append(self, item: object) -> None:
-        """Ignore list items (for pickled list subclasses)."""
-
-    def extend(self, items: object) -> None:
-        """Ignore list items (for pickled list subclasses)."""
-
-
-# What a state dict needs (torch resolves storage classes itself before asking).
-_TRUSTED_GLOBALS = {
-    ("collections", "OrderedDict"): OrderedDict,
-    ("torch", "Size"): torch.Size,
-    ("torch", "device"): torch.device,
-    ("torch.nn.parameter", "Parameter"): torch.nn.Parameter,
-    ("torch._utils", "_rebuild_tensor"): torch._utils._rebuild_tensor,
-    ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
-    ("torch._utils", "_rebuild_parameter"): torch._utils._rebuild_parameter,
-    ("torch._utils", "_rebuild_parameter_with_state"): torch._utils._rebuild_parameter_with_state,
-    ("_codecs", "encode"): codecs.encode,  # how protocol 2 stores bytes
-    ("builtins", "set"): set,
-    ("builtins", "frozenset"): frozenset,
-    ("builtins", "complex"): complex,
-}
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str) -> object:
-        trusted = _TRUSTED_GLOBALS.get((module, name))
-        if trusted is not None:
-            return trusted
-        if module == "torch" and isinstance(getattr(torch, name, None), torch.dtype):
-            return getattr(torch, name)
-        return _Opaque
-
-
-# The pickle_module torch.load expects: an Unpickler class, and load() for the legacy file format.
-_restricted_pickle = types.SimpleNamespace(
-    Unpickler=_RestrictedUnpickler,
-    load=lambda file, **kwargs: _RestrictedUnpickler(file, **kwargs).load(),
-    __name__="onebev_model.pretrained._restricted_pickle",
-)
-
-
 @dataclass(frozen=True)
 class BackboneLoadReport:
     """What :func:`load_pretrained_backbone` did: tensors loaded, left at init, and dropped from the file."""
@@ -117,7 +56,7 @@ class BackboneLoadReport:
 def read_checkpoint_state(path: str | PathLike[str]) -> dict[str, torch.Tensor]:
     """The state dict inside ``path``: its ``model`` entry, or the file itself if it is a bare state dict."""
     try:
-        content = torch.load(path, map_location="cpu", weights_only=False, pickle_module=_restricted_pickle)
+        content, _ = restricted_torch_load(path, inert_packages=None)
     except OSError as error:
         raise CheckpointError(f"{path}: cannot read checkpoint ({error.strerror or error})") from error
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, TypeError, AttributeError, KeyError) as error:

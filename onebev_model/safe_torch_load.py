@@ -8,7 +8,8 @@ that uses it runs:
 - tensor rebuilding and plain containers resolve to the real functions (data only);
 - globals of the packages named in ``inert_packages`` (e.g. ``mmengine``) become :class:`InertObject`
   stand-ins that accept any arguments, items and state and do nothing, so the rest of the file reads;
-- any other global (``os.system``, ``builtins.eval``, ...) is refused: :class:`ForbiddenGlobal`.
+- any other global (``os.system``, ``builtins.eval``, ...) is refused: :class:`ForbiddenGlobal`; or, with
+  ``inert_packages=None``, becomes a stand-in too (nothing runs either way; refusing says so loudly).
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ class InertObject(dict):
         """Ignore list items (pickled list subclasses)."""
 
 
-def _unpickler_module(inert_packages: Collection[str], stand_ins: set[str]) -> types.SimpleNamespace:
+def _unpickler_module(inert_packages: frozenset[str] | None, stand_ins: set[str]) -> types.SimpleNamespace:
     """The ``pickle_module`` torch.load expects (an Unpickler class and load()), recording stand-ins by name."""
 
     class RestrictedUnpickler(pickle.Unpickler):
@@ -87,7 +88,7 @@ def _unpickler_module(inert_packages: Collection[str], stand_ins: set[str]) -> t
                 return trusted
             if module == "torch" and isinstance(getattr(torch, name, None), torch.dtype):
                 return getattr(torch, name)
-            if module.split(".")[0] in inert_packages:
+            if inert_packages is None or module.split(".")[0] in inert_packages:
                 stand_ins.add(f"{module}.{name}")
                 return InertObject
             raise ForbiddenGlobal(f"{module}.{name}")
@@ -97,8 +98,12 @@ def _unpickler_module(inert_packages: Collection[str], stand_ins: set[str]) -> t
                                  __name__="onebev_model.safe_torch_load.restricted")
 
 
-def restricted_torch_load(path: str | PathLike[str], inert_packages: Collection[str]) -> tuple[Any, tuple[str, ...]]:
+def restricted_torch_load(path: str | PathLike[str], inert_packages: Collection[str] | None
+                          ) -> tuple[Any, tuple[str, ...]]:
     """Unpickle a torch file on the CPU; returns (content, sorted names of the globals made inert).
+
+    ``inert_packages``: top-level package names whose globals become stand-ins; None: every global
+    outside the data allow-list does.
 
     Raises:
         ForbiddenGlobal: the file names a global outside the data allow-list and ``inert_packages``.
@@ -106,5 +111,6 @@ def restricted_torch_load(path: str | PathLike[str], inert_packages: Collection[
     """
     stand_ins: set[str] = set()
     content = torch.load(path, map_location="cpu", weights_only=False,
-                         pickle_module=_unpickler_module(frozenset(inert_packages), stand_ins))
+                         pickle_module=_unpickler_module(None if inert_packages is None else frozenset(inert_packages),
+                                                         stand_ins))
     return content, tuple(sorted(stand_ins))
