@@ -48,6 +48,9 @@ def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, basel
         if list(dataset.classes) != list(saved["classes"]):
             raise OneBevError(f"--data: {data} has classes {list(dataset.classes)} but {checkpoint} was trained "
                               f"on {list(saved['classes'])}")
+        if baseline and "label_prior" not in saved:
+            raise OneBevError(f"--baseline: {checkpoint} holds no label prior (it comes from a training run, "
+                              "an imported checkpoint has none)")
         torch_device = pick_device(device)
         model = rebuild_model(saved).to(torch_device)
         scores, prior = evaluate(model, dataset, batch_size=batch_size or cfg.eval_batch_size,

@@ -67,14 +67,12 @@ def checkpoint(source: Path, target: Path, preset: str | None) -> None:
 
     No code from the file runs: mmengine/numpy objects are read as inert stand-ins, anything else is refused.
     """
-    from onebev_model.authors_checkpoint import import_authors_checkpoint, read_authors_checkpoint
+    from onebev_model.authors_checkpoint import read_authors_checkpoint, write_checkpoint
 
     try:
-        if preset is None:
-            preset = _preset_of(read_authors_checkpoint(source).state_dict, source)
-        training, dataset, classes = CHECKPOINT_PRESETS[preset]
-        report = import_authors_checkpoint(source, target, training_preset=training, dataset=dataset,
-                                           classes=classes)
+        authors = read_authors_checkpoint(source)
+        training, dataset, classes = CHECKPOINT_PRESETS[preset or _preset_of(authors.state_dict, source)]
+        report = write_checkpoint(authors, target, training_preset=training, dataset=dataset, classes=classes)
     except OneBevError as error:
         raise click.ClickException(str(error)) from None
     meta = ", ".join(f"{k} {v}" for k, v in report.checkpoint.meta.items() if k in ("epoch", "iter"))

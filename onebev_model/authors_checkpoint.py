@@ -19,7 +19,6 @@ Name correspondence (theirs -> ours), from their module definitions (VMamba ``Ba
 
 from __future__ import annotations
 
-import hashlib
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ from onebev_model.checkpointing import save_atomic
 from onebev_model.safe_torch_load import ForbiddenGlobal, restricted_torch_load
 from onebev_model.training_config import resolve
 from stitcher.errors import OneBevError
+from stitcher.shards import file_sha256
 
 # Packages whose objects an mmengine checkpoint keeps beside the weights; none of them runs here.
 INERT_PACKAGES = ("mmengine", "mmcv", "mmseg", "mmdet", "numpy", "onebev")
@@ -136,6 +136,7 @@ def convert_state_dict(theirs: dict[str, torch.Tensor], config: ModelConfig, nam
 class AuthorsCheckpoint:
     """What an authors' file holds: the state dict, plain facts from ``meta``, and what was not used."""
 
+    path: Path
     state_dict: dict[str, torch.Tensor]
     meta: dict[str, Any]
     unused_entries: tuple[str, ...]
@@ -166,14 +167,13 @@ def read_authors_checkpoint(path: str | PathLike[str]) -> AuthorsCheckpoint:
         raise AuthorsCheckpointError(f"{path}: holds no '{STATE_ENTRY}' of tensors (found: {found or 'nothing'})")
     meta = content.get("meta")
     facts = {k: meta[k] for k in _META_FIELDS if isinstance(meta, dict) and isinstance(meta.get(k), (int, str))}
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    return AuthorsCheckpoint(state_dict=state, meta=facts, stand_ins=stand_ins, sha256=digest,
+    return AuthorsCheckpoint(path=path, state_dict=state, meta=facts, stand_ins=stand_ins, sha256=file_sha256(path),
                              unused_entries=tuple(str(k) for k in content if k not in (STATE_ENTRY, "meta")))
 
 
 @dataclass(frozen=True)
 class ImportReport:
-    """What :func:`import_authors_checkpoint` wrote."""
+    """What :func:`write_checkpoint` wrote."""
 
     tensors: int
     parameters: int
@@ -181,26 +181,25 @@ class ImportReport:
     checkpoint: AuthorsCheckpoint
 
 
-def import_authors_checkpoint(source: str | PathLike[str], target: str | PathLike[str], *, training_preset: str,
-                              dataset: str, classes: Sequence[str]) -> ImportReport:
-    """Convert ``source`` into an onebev checkpoint at ``target`` that onebev-eval and onebev-predict read.
+def write_checkpoint(authors: AuthorsCheckpoint, target: str | PathLike[str], *, training_preset: str,
+                     dataset: str, classes: Sequence[str]) -> ImportReport:
+    """Convert an authors' checkpoint into an onebev checkpoint at ``target`` (onebev-eval / onebev-predict read it).
 
     Args:
+        authors: as read by :func:`read_authors_checkpoint`.
         training_preset: the training preset whose network the weights are for (``nuscenes-360``, ...);
             the checkpoint records it with ``normalization = reference`` and ``len(classes)`` classes.
         dataset: the dataset name recorded (``nuscenes-360`` or ``deepaccident-360``).
         classes: the class names, in the order of the head's output channels.
 
     Raises:
-        AuthorsCheckpointError: see :func:`read_authors_checkpoint` and :func:`convert_state_dict`;
-            ``target`` is then not written.
+        AuthorsCheckpointError: see :func:`convert_state_dict`; ``target`` is then not written.
     """
-    authors = read_authors_checkpoint(source)
     train_config = resolve(training_preset, {"normalization": NORMALIZATION}).for_classes(len(classes))
-    state = convert_state_dict(authors.state_dict, train_config.model, str(source))
+    state = convert_state_dict(authors.state_dict, train_config.model, str(authors.path))
     save_atomic({
         "model": state, "train_config": train_config.to_dict(), "classes": list(classes), "dataset": dataset,
-        "imported_from": {"file": str(source), "sha256": authors.sha256, "meta": authors.meta,
+        "imported_from": {"file": str(authors.path), "sha256": authors.sha256, "meta": authors.meta,
                           "unused_entries": list(authors.unused_entries)},
     }, Path(target))
     parameters = sum(t.numel() for k, t in state.items() if k in _parameter_names(train_config.model))

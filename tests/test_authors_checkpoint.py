@@ -27,7 +27,8 @@ from cli.eval import main as eval_main
 from cli.import_ import main
 from cli.predict import main as predict_main
 from onebev_model import build_model
-from onebev_model.authors_checkpoint import AuthorsCheckpointError, convert_state_dict, import_authors_checkpoint
+from onebev_model.authors_checkpoint import (AuthorsCheckpointError, convert_state_dict, read_authors_checkpoint,
+                                             write_checkpoint)
 from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
 from stitcher.classes import NUSCENES_CLASSES
 
@@ -112,8 +113,8 @@ def tiny() -> torch.nn.Module:
 def test_round_trip_gives_back_every_tensor_and_evaluates(tiny, tmp_path):
     source = save_authors_checkpoint(tmp_path / "authors.pth", authors_state(tiny))
     target = tmp_path / "imported.pt"
-    report = import_authors_checkpoint(source, target, training_preset="tiny", dataset="nuscenes-360",
-                                       classes=NUSCENES_CLASSES)
+    report = write_checkpoint(read_authors_checkpoint(source), target, training_preset="tiny",
+                              dataset="nuscenes-360", classes=NUSCENES_CLASSES)
     assert report.tensors == len(tiny.state_dict())
     assert report.checkpoint.meta == {"epoch": 50, "iter": 703250, "mmengine_version": "0.10.3"}
     assert set(report.checkpoint.unused_entries) == {"message_hub", "optimizer", "param_schedulers"}
@@ -131,6 +132,9 @@ def test_round_trip_gives_back_every_tensor_and_evaluates(tiny, tmp_path):
                                             "--device", "cpu"], catch_exceptions=False)
     assert scored.exit_code == 0, scored.output
     assert "1 frames" in scored.output
+    no_prior = CliRunner().invoke(eval_main, ["--data", str(data), "--checkpoint", str(target), "--split", "val",
+                                              "--baseline"])
+    assert no_prior.exit_code != 0 and "--baseline" in no_prior.output and "label prior" in no_prior.output
     picture = tmp_path / "bev.png"
     drawn = CliRunner().invoke(predict_main, ["--checkpoint", str(target), "--data", str(data), "--split", "val",
                                               "--index", "0", "--out", str(picture), "--device", "cpu"],
