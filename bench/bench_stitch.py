@@ -33,7 +33,7 @@ from stitcher.geometry_calibrated import DEFAULT_SPHERE_RADIUS_M
 from stitcher.lut import KERNELS, METHODS, LookupTable, build_lookup_table, get_lookup_table, load_table, save_table
 from stitcher.remap import SEG_CAMERA, SEG_COL, SEG_HEIGHT, SEG_OFFSET, SEG_ROW, SEG_WIDTH
 
-SCENE = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes-scene-0061"
+SCENE = Path(__file__).resolve().parents[1] / "tests" / "data" / "nuscenes-scene-0061"
 
 
 def load_frame() -> tuple[Rig, list[bytes]]:

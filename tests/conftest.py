@@ -1,22 +1,24 @@
-"""Shared test fixtures: the genuine nuScenes frame shipped in ../shared, a private table cache."""
+"""Shared test fixtures: the genuine nuScenes frame shipped in tests/data, a private table cache."""
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-SCENE_0061 = SHARED / "data" / "nuscenes-scene-0061"
+# CI sets HYPOTHESIS_PROFILE=ci (.ci/run): the same examples on every run, so a red CI reproduces exactly.
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+
+SCENE_0061 = Path(__file__).resolve().parent / "data" / "nuscenes-scene-0061"
 
 
 @pytest.fixture(scope="session")
 def scene_0061() -> Path:
     """The one-frame genuine nuScenes root (v1.0-mini, scene-0061) with the authors' panorama."""
-    if not SCENE_0061.is_dir():
-        pytest.fail(f"missing test data {SCENE_0061}: the shared/ folder must sit beside the repository")
     return SCENE_0061
 
 

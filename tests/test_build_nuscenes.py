@@ -28,6 +28,7 @@ from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
 from build_checks import assert_fails_naming
+from reference_checks import assert_reproduces_reference
 from cli.build import main
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.codec import decode_panorama
@@ -355,18 +356,16 @@ def test_splits_without_frames(scene_0061, tmp_path) -> None:
 
 # ---- the genuine frame ----------------------------------------------------------------------------
 
-def test_scene_0061_reproduces_the_authors_panorama(scene_0061, tmp_path) -> None:
+@pytest.mark.parametrize("codec", ["png", "jpeg"])
+def test_scene_0061_reproduces_the_authors_panorama(scene_0061, tmp_path, codec) -> None:
     out = tmp_path / "out"
     result = build("--root", str(scene_0061), "--version", "v1.0-mini", "--out", str(out), "--splits", "mini_train",
-                   "--codec", "png", "--geometry", "paper", "--workers", "1", "--cache-dir", str(tmp_path / "cache"))
+                   "--codec", codec, "--geometry", "paper", "--workers", "1")
     assert result.exit_code == 0, result.output
     with h5py.File(out / "mini_train/shard-00000.h5") as h5:
         assert list(h5["frame_id"].asstr()[:]) == ["ca9a282c9e77460f8360f564131a8af5"]
-        ours = decode_panorama(h5["pano"][0].tobytes()).astype(np.float64)
-    reference = cv2.imread(str(scene_0061 / "reference_pano.png")).astype(np.float64)
-    mse = np.mean((ours - reference) ** 2)
-    assert 10 * np.log10(255.0 ** 2 / max(mse, 1e-12)) >= 40.0
-    assert np.mean(np.abs(ours - reference)) <= 1.0
+        ours = decode_panorama(h5["pano"][0].tobytes())
+    assert_reproduces_reference(ours, cv2.imread(str(scene_0061 / "reference_pano.webp")), codec)
 
 
 # ---- invalid map geometry ---------------------------------------------------------------------------

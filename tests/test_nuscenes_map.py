@@ -20,7 +20,6 @@ from stitcher.sources.nuscenes_map import MapRasterizer, lidar_patch, patch_devk
 
 # Captured before any test patches the devkit (pytest imports every test module before running any).
 DEVKIT_MASK_FOR_LINES = NuScenesMapExplorer.__dict__["mask_for_lines"]
-SCENE_0061 = Path("/work/shared/data/nuscenes-scene-0061")
 LOCATION = "singapore-onenorth"
 ORIGIN = np.array([400.0, 700.0])  # where the fixture world sits in global metres
 
@@ -281,11 +280,11 @@ def test_rasterizer_for_loads_each_location_once_per_process(street_root):
     assert rasterizer_for(street_root, LOCATION, "segments") is not first
 
 
-def test_real_scene_0061_frame_equals_devkit():
+def test_real_scene_0061_frame_equals_devkit(scene_0061):
     from nuscenes.nuscenes import NuScenes
     from pyquaternion import Quaternion
 
-    nusc = NuScenes("v1.0-mini", str(SCENE_0061), verbose=False)
+    nusc = NuScenes("v1.0-mini", str(scene_0061), verbose=False)
     lidar = nusc.get("sample_data", nusc.sample[0]["data"]["LIDAR_TOP"])
 
     def matrix(record: dict) -> np.ndarray:
@@ -297,7 +296,7 @@ def test_real_scene_0061_frame_equals_devkit():
     lidar2global = matrix(nusc.get("ego_pose", lidar["ego_pose_token"])) @ matrix(
         nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"]))
     location = nusc.get("log", nusc.get("scene", nusc.sample[0]["scene_token"])["log_token"])["location"]
-    rasterizer = MapRasterizer(SCENE_0061, location)
+    rasterizer = MapRasterizer(scene_0061, location)
     ours = rasterizer.labels(lidar2global)
     np.testing.assert_array_equal(ours, devkit_labels(rasterizer.map, lidar2global, "layer"))
     assert ours.reshape(6, -1).sum(axis=1).min() >= 2, "every class of the fixture map is in view"

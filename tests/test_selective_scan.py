@@ -26,25 +26,34 @@ def make_inputs(
     length: int = 37,
     *,
     extras: bool = True,
+    softplus: bool = False,
     delta_scale: float = 1.0,
     dtype: torch.dtype = torch.float64,
     seed: int = 0,
 ) -> dict[str, torch.Tensor | None]:
-    """Random scan inputs requiring grad; A = -exp(A_logs) as in VMamba; extras = D, z and delta_bias."""
+    """Random scan inputs requiring grad; A = -exp(A_logs) as in VMamba; extras = D, z and delta_bias.
+
+    Inside the scan's domain: delta + delta_bias is a step length >= 0 once through the optional softplus,
+    so for a scan without ``softplus`` both are drawn non-negative.
+    """
     gen = torch.Generator().manual_seed(seed)
 
     def rand(*shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=gen, dtype=torch.float64)
 
+    def step(*shape: int) -> torch.Tensor:
+        values = rand(*shape)
+        return values if softplus else values.abs()
+
     tensors = {
         "u": rand(batch, dim, length),
-        "delta": rand(batch, dim, length) * delta_scale,
+        "delta": step(batch, dim, length) * delta_scale,
         "A": -torch.exp(rand(dim, n_state)),
         "B": rand(batch, groups, n_state, length),
         "C": rand(batch, groups, n_state, length),
         "D": rand(dim) if extras else None,
         "z": rand(batch, dim, length) if extras else None,
-        "delta_bias": rand(dim) if extras else None,
+        "delta_bias": step(dim) if extras else None,
     }
     return {k: None if v is None else v.to(dtype).requires_grad_() for k, v in tensors.items()}
 
@@ -83,13 +92,13 @@ CHUNKS = {1: (1, 4), 7: (7, 3), 64: (8, 10), 100: (10, 32), 257: (257, 16)}
 @pytest.mark.parametrize("length,chunk", [(n, c) for n, cs in CHUNKS.items() for c in cs])
 @pytest.mark.parametrize("full", [True, False], ids=["grouped+D+z+bias+softplus", "plain"])
 def test_forward_and_gradients_match_reference(backend: str, length: int, chunk: int, full: bool) -> None:
-    inputs = make_inputs(length=length, groups=3 if full else 1, extras=full)
+    inputs = make_inputs(length=length, groups=3 if full else 1, extras=full, softplus=full)
     assert_matches_reference(backend, inputs, chunk_size=chunk, delta_softplus=full)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_gradcheck(backend: str) -> None:
-    inputs = make_inputs(batch=1, dim=4, groups=2, n_state=3, length=6, seed=3)
+    inputs = make_inputs(batch=1, dim=4, groups=2, n_state=3, length=6, softplus=True, seed=3)
 
     def scan(*tensors: torch.Tensor) -> torch.Tensor:
         return selective_scan_fn(*tensors, delta_softplus=True, chunk_size=4, backend=backend)
@@ -99,7 +108,7 @@ def test_gradcheck(backend: str) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_float32_inputs_match_float64(backend: str) -> None:
-    exact = make_inputs(length=257, dim=8, groups=2, n_state=16)
+    exact = make_inputs(length=257, dim=8, groups=2, n_state=16, softplus=True)
     single = {k: v.detach().float().requires_grad_() for k, v in exact.items()}
     y64, g64 = scan_and_grads(selective_scan_fn, exact, delta_softplus=True, backend=backend)
     y32, g32 = scan_and_grads(selective_scan_fn, single, delta_softplus=True, backend=backend)
@@ -133,12 +142,16 @@ def test_half_precision_input_returns_its_dtype_computed_in_float32() -> None:
 def test_random_shapes_match_reference(
     batch, groups, per_group, n_state, length, chunk, extras, softplus, seed, backend
 ) -> None:
-    inputs = make_inputs(batch, groups * per_group, groups, n_state, length, extras=extras, seed=seed)
+    inputs = make_inputs(batch, groups * per_group, groups, n_state, length, extras=extras, softplus=softplus,
+                         seed=seed)
+    if not softplus:  # the steps stay inside the scan's domain
+        bias = 0.0 if inputs["delta_bias"] is None else inputs["delta_bias"][:, None]
+        assert (inputs["delta"] + bias).min() >= 0
     assert_matches_reference(backend, inputs, chunk_size=chunk, delta_softplus=softplus)
 
 
 def test_numba_and_torch_paths_agree_at_model_like_size() -> None:
-    inputs = make_inputs(batch=1, dim=16, groups=4, n_state=16, length=3000, dtype=torch.float32)
+    inputs = make_inputs(batch=1, dim=16, groups=4, n_state=16, length=3000, softplus=True, dtype=torch.float32)
     y_numba, g_numba = scan_and_grads(selective_scan_fn, inputs, delta_softplus=True, backend="numba")
     y_torch, g_torch = scan_and_grads(selective_scan_fn, inputs, delta_softplus=True, backend="torch")
     assert_close_relative(y_numba, y_torch, 1e-5, "y")
@@ -150,7 +163,8 @@ def test_numba_and_torch_paths_agree_at_model_like_size() -> None:
 def long_scan_reference(dtype: torch.dtype) -> tuple[dict, torch.Tensor, dict]:
     """L = 5000 inputs with large steps and their reference result (computed once per dtype)."""
     # delta up to ~30 with |A| up to ~e^3: exponents far below what exp(+A*cumsum) tricks survive.
-    inputs = make_inputs(batch=1, dim=4, groups=2, n_state=16, length=5000, delta_scale=10.0, seed=5)
+    inputs = make_inputs(batch=1, dim=4, groups=2, n_state=16, length=5000, softplus=True, delta_scale=10.0,
+                         seed=5)
     inputs = {k: v.detach().to(dtype).requires_grad_() for k, v in inputs.items()}
     return inputs, *scan_and_grads(selective_scan_reference, inputs, delta_softplus=True)
 
@@ -172,7 +186,7 @@ def test_long_scan_with_large_steps_is_finite_and_exact(backend: str, dtype: tor
 def test_saved_memory_does_not_hold_every_state(backend: str) -> None:
     """What autograd keeps for backward is O(inputs): far below the batch*dim*L*N states a step loop keeps."""
     batch, dim, n_state, length = 1, 32, 16, 2048
-    inputs = make_inputs(batch, dim, 1, n_state, length, dtype=torch.float32)
+    inputs = make_inputs(batch, dim, 1, n_state, length, softplus=True, dtype=torch.float32)
     saved: list[torch.Tensor] = []
 
     def pack(t: torch.Tensor) -> torch.Tensor:
@@ -189,7 +203,7 @@ def test_saved_memory_does_not_hold_every_state(backend: str) -> None:
 def test_default_backends_are_reported() -> None:
     assert scan_backend("cpu") == "numba"
     assert scan_backend(torch.device("meta")) == "torch"
-    inputs = make_inputs(length=20)
+    inputs = make_inputs(length=20, softplus=True)
     auto = selective_scan_fn(**inputs, delta_softplus=True)
     assert torch.equal(auto, selective_scan_fn(**inputs, delta_softplus=True, backend="numba"))
 

@@ -17,10 +17,7 @@ from stitcher.lut import build_lookup_table, get_lookup_table
 from stitcher.panorama import ray_directions
 from stitcher.synth.rig import nuscenes_rig
 
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
-    return float(10 * np.log10(255.0**2 / mse))
+from reference_checks import assert_reproduces_reference
 
 
 @pytest.fixture(scope="module")
@@ -37,13 +34,10 @@ def frame_0061(scene_0061):
 
 def test_reproduces_the_authors_panorama(frame_0061, scene_0061, tmp_path):
     rig, images = frame_0061
-    reference = decode_image(scene_0061 / "reference_pano.png")
+    reference = decode_image(scene_0061 / "reference_pano.webp")
     table = get_lookup_table(rig, "paper", cache_dir=tmp_path)
     assert table.coverage.min() >= 1  # every pixel of the real rig seen
-    pano = table.stitch(images)
-    assert pano.shape == reference.shape == (600, 9600, 3)
-    assert psnr(pano, reference) >= 40.0
-    assert np.mean(np.abs(pano.astype(np.int16) - reference)) <= 1.0
+    assert_reproduces_reference(table.stitch(images), reference, "png")  # lossless: as --codec png
 
 
 def test_offsets_and_radii_of_the_real_rig():
