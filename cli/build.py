@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
+from cli.errors import OneLineGroup, user_error
 from stitcher.build import (CODECS, GEOMETRIES, BuildOptions, BuildSummary, Part, PreparedBuild,
                             prepare_build, run_build, write_manifest_only)
 from stitcher.errors import OneBevError
@@ -59,7 +60,7 @@ def build_options(command: Callable) -> Callable:
     return command
 
 
-@click.group()
+@click.group(cls=OneLineGroup)
 def main() -> None:
     """Build a OneBEV benchmark: 600x9600 panoramas + BEV labels in HDF5 shards with a manifest.
 
@@ -132,7 +133,7 @@ def _build(make_source: Callable[[], DataSource], *, out: Path, splits: str | No
         with tqdm(total=prepared.todo_frames, unit="frame", dynamic_ncols=True, disable=None) as bar:
             summary = run_build(prepared, progress=_FrameBar(bar))
     except OneBevError as error:
-        raise click.ClickException(str(error)) from None
+        raise user_error(error) from None
     click.echo(format_summary(prepared, summary))
 
 

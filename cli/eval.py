@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from cli.errors import OneLineCommand, check_split, user_error
 from cli.train import BarReporter
 from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
 from onebev_model.data import ShardDataset
@@ -22,7 +23,7 @@ def _write_json(path: Path, report: dict) -> None:
     os.replace(temporary, path)
 
 
-@click.command()
+@click.command(cls=OneLineCommand)
 @click.option("--data", type=click.Path(path_type=Path, file_okay=False), required=True,
               help="shard folder written by onebev-build")
 @click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True,
@@ -42,6 +43,7 @@ def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, basel
     IoU@max takes each class's best threshold (the paper's number), IoU@0.5 a fixed one.
     """
     try:
+        check_split(data, split)
         saved = load_checkpoint(checkpoint)
         cfg = checkpoint_config(saved)
         dataset = ShardDataset.from_manifest(data, split, cfg.model.input_size)
@@ -58,7 +60,7 @@ def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, basel
                                  device=torch_device, autocast=autocast_context(cfg, torch_device),
                                  prior=saved["label_prior"] if baseline else None, reporter=BarReporter())
     except OneBevError as error:
-        raise click.ClickException(str(error)) from None
+        raise user_error(error) from None
     classes = list(dataset.classes)
     report = scores.summary(classes)
     rows = {"OneBEV IoU@max": (report["iou@max"], report["miou@max"]),

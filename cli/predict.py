@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import torch
 
+from cli.errors import OneLineCommand, check_split, user_error
 from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
 from onebev_model.data import ShardDataset, to_network_input
 from onebev_model.training import pick_device
@@ -47,7 +48,7 @@ def _load_frame(pano: Path | None, data: Path | None, split: str, index: int | N
     return image, truth, f"{split} frame {index}", read_manifest(data)["bev"]["range_m"]
 
 
-@click.command()
+@click.command(cls=OneLineCommand)
 @click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True,
               help="RUN/best.pt or RUN/last.pt written by onebev-train")
 @click.option("--pano", type=click.Path(path_type=Path, dir_okay=False), default=None,
@@ -71,6 +72,8 @@ def main(checkpoint: Path, pano: Path | None, equirect: Path | None, yaw_deg: fl
     try:
         if sum(given is not None for given in (pano, equirect, data)) != 1:
             raise OneBevError("give exactly one of --pano FILE, --equirect FILE or --data OUT --index I")
+        if data is not None:
+            check_split(data, split)
         saved = load_checkpoint(checkpoint)
         input_size = checkpoint_config(saved).model.input_size
         if equirect is not None:
@@ -88,5 +91,5 @@ def main(checkpoint: Path, pano: Path | None, equirect: Path | None, yaw_deg: fl
         prediction_figure(image, probs >= threshold, truth, saved["dataset"], saved["classes"], out_path,
                           title=f"{checkpoint.name}: {title}", range_m=range_m)
     except OneBevError as error:
-        raise click.ClickException(str(error)) from None
+        raise user_error(error) from None
     click.echo(f"wrote {out_path}")

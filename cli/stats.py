@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from cli.errors import OneLineCommand, check_split, user_error
 from stitcher.errors import OneBevError
 from stitcher.preview import ratio_chart
 from stitcher.stats import ALL_SPLITS, DatasetStats, raw_deepaccident_stats, shard_set_stats
@@ -28,7 +29,7 @@ def format_report(stats: DatasetStats) -> str:
     return "\n".join(lines)
 
 
-@click.command()
+@click.command(cls=OneLineCommand)
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--split", default=ALL_SPLITS, show_default=True,
               help="Split to count, or 'all' (with --raw: train and val).")
@@ -42,12 +43,14 @@ def format_report(stats: DatasetStats) -> str:
 def main(path: Path, split: str, as_json: bool, plot: Path | None, raw: str | None, workers: int) -> None:
     """Class statistics of the shard set PATH (the OUT of onebev-build), or of a raw dataset root."""
     try:
+        if not raw and split != ALL_SPLITS:
+            check_split(path, split)
         stats = raw_deepaccident_stats(path, split, workers) if raw else shard_set_stats(path, split)
         if plot is not None:
             ratio_chart(stats.dataset, stats.classes, stats.counts.pixel_ratio,
                         stats.counts.presence_ratio, stats.counts.frames, plot)
     except OneBevError as err:
-        raise click.ClickException(str(err)) from None
+        raise user_error(err) from None
     click.echo(json.dumps(stats.to_json(), indent=2) if as_json else format_report(stats))
     if plot is not None:
         click.echo(f"plot written to {plot}", err=True)

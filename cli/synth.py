@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import click
 from tqdm import tqdm
 
+from cli.errors import OneLineGroup, user_error
 from stitcher.errors import OneBevError
 
 if TYPE_CHECKING:
@@ -64,11 +65,11 @@ def _run(make: Callable[..., dict], unit: str, preview: str | None, sheet: Calla
             write_contact_sheet(preview, sheet())
             summary["preview"] = preview
     except OneBevError as error:
-        raise click.ClickException(str(error)) from None
+        raise user_error(error) from None
     click.echo(json.dumps(summary, indent=1))
 
 
-@click.group()
+@click.group(cls=OneLineGroup)
 def main() -> None:
     """Write a small procedurally generated dataset in a real dataset's on-disk format."""
 

@@ -9,7 +9,8 @@ from typing import TypeVar
 import click
 from tqdm import tqdm
 
-from onebev_model.training_config import PRESETS, apply_overrides, field_help, resolve
+from cli.errors import BadFlag, OneLineCommand, check_split, user_error
+from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help, resolve
 from onebev_model.training import saved_config, train
 from stitcher.errors import OneBevError
 
@@ -43,7 +44,31 @@ def _override_options(command):
     return command
 
 
-@click.command(context_settings={"max_content_width": 110})
+def _refused(base: TrainConfig, given: dict[str, str]) -> OneBevError | None:
+    """Why ``base`` with the flags ``given`` applied is refused (by the training or the model config), or None."""
+    try:
+        apply_overrides(base, given)
+    except OneBevError as error:
+        return error
+    return None
+
+
+def _config_from_flags(base: TrainConfig, given: dict[str, str]) -> TrainConfig:
+    """The run's config; a refused value is a :class:`BadFlag` naming the flag refused on its own (or all)."""
+    problem = _refused(base, given)
+    if problem is None:
+        return apply_overrides(base, given)
+    for name, text in given.items():
+        alone = _refused(base, {name: text})
+        if alone is not None:
+            problem, given = alone, {name: text}
+            break
+    text = str(problem)
+    flags = ", ".join(f"--{name.replace('_', '-')}" for name in given) or "--config"
+    raise BadFlag(text if text.startswith("--") else f"{flags}: {text}")
+
+
+@click.command(cls=OneLineCommand, context_settings={"max_content_width": 110})
 @click.option("--data", type=click.Path(path_type=Path, file_okay=False), required=True,
               help="shard folder written by onebev-build (holds manifest.json)")
 @click.option("--config", "preset", default=None, metavar="NAME",
@@ -64,15 +89,19 @@ def main(data: Path, preset: str | None, run_dir: Path, device: str, resume: boo
     given = {name: text for name, text in overrides.items() if text is not None}
     try:
         if resume:
-            cfg = apply_overrides(saved_config(run_dir), given)
+            base = saved_config(run_dir)
         elif preset is None:
             raise OneBevError(f"--config: give a preset ({', '.join(PRESETS)}) or --resume")
         else:
-            cfg = resolve(preset, given)
+            base = resolve(preset)
+        cfg = _config_from_flags(base, given)
+        check_split(data, cfg.train_split, "--train-split")
+        if cfg.eval_every:
+            check_split(data, cfg.val_split, "--val-split")
         summary = train(data, run_dir, cfg, device=device, resume=resume, pretrained=pretrained,
                         reporter=BarReporter())
     except OneBevError as error:
-        raise click.ClickException(str(error)) from None
+        raise user_error(error) from None
     if summary:
         click.echo(f"val mIoU@max {100 * summary['miou@max']:.1f} after epoch {summary['epoch']} "
                    f"(prior baseline {100 * summary['prior_miou@max']:.1f}); checkpoints in {run_dir}")

@@ -103,7 +103,7 @@ def preview_frame(out_dir: str | Path, split: str, index: int, out_path: str | P
     paths = manifest_shards(manifest, out_dir, split)
     frames = manifest["splits"][split]["frames"]
     if not 0 <= index < frames:
-        raise OneBevError(f"frame index {index} is outside split {split} of {out_dir} "
+        raise OneBevError(f"--index {index}: outside split {split} of {out_dir} "
                           f"({frames} frames: 0..{frames - 1})")
     for path, shard in zip(paths, manifest["splits"][split]["shards"]):  # always breaks: index < frames
         if index < shard["frames"]:
