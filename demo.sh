@@ -28,16 +28,24 @@ $BIN/onebev-stats --raw deepaccident "$OUT/deepaccident-raw" --plot "$OUT/deepac
 step "4/7 preview of one frame"
 $BIN/onebev-show "$OUT/nuscenes360" --split mini_val --index 0 --out "$OUT/nuscenes360-frame.png"
 
-step "5/7 train the tiny model (CPU)"
-$BIN/onebev-train --data "$OUT/nuscenes360" --config tiny --out "$OUT/run"
+# mini_val is the split the demo reports, so training never looks at it (--eval-every 0: no best.pt picked
+# on it); the final weights, last.pt, are what is scored.
+step "5/7 train the tiny model (CPU) on mini_train"
+$BIN/onebev-train --data "$OUT/nuscenes360" --config tiny --out "$OUT/run" --eval-every 0
 
-step "6/7 evaluate against the prior baseline"
-$BIN/onebev-eval --data "$OUT/nuscenes360" --checkpoint "$OUT/run/best.pt" --split mini_val --baseline \
+step "6/7 evaluate last.pt on mini_val against the prior baseline"
+$BIN/onebev-eval --data "$OUT/nuscenes360" --checkpoint "$OUT/run/last.pt" --split mini_val --baseline \
     --json "$OUT/eval.json"
 
 step "7/7 prediction picture"
-$BIN/onebev-predict --checkpoint "$OUT/run/best.pt" --data "$OUT/nuscenes360" --split mini_val --index 0 \
+$BIN/onebev-predict --checkpoint "$OUT/run/last.pt" --data "$OUT/nuscenes360" --split mini_val --index 0 \
     --out "$OUT/prediction.png"
 
 printf '\nDemo outputs in %s/:\n' "$OUT"
 ls -1 "$OUT"/*.png "$OUT"/eval.json
+$BIN/python - "$OUT/eval.json" <<'SCORES'
+import json, sys
+report = json.load(open(sys.argv[1]))
+print(f"mini_val mIoU@max: tiny model ({report['checkpoint']}) {100 * report['miou@max']:.1f}, "
+      f"prior baseline {100 * report['prior']['miou@max']:.1f}")
+SCORES
