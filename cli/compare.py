@@ -11,6 +11,7 @@ import click
 import numpy as np
 from tqdm import tqdm
 
+from cli.errors import OneLineCommand, check_split, user_error
 from onebev_model.metrics import format_table
 from stitcher.compare import Comparison, compare_shard_sets, plot_psnr
 from stitcher.errors import OneBevError
@@ -58,7 +59,7 @@ def format_comparison(comparison: Comparison) -> str:
     return "\n".join(lines)
 
 
-@click.command()
+@click.command(cls=OneLineCommand)
 @click.argument("a", type=click.Path(path_type=Path, file_okay=False))
 @click.argument("b", type=click.Path(path_type=Path, file_okay=False))
 @click.option("--split", "splits", multiple=True, help="Split to compare (repeatable) [default: every common one].")
@@ -72,12 +73,15 @@ def main(a: Path, b: Path, splits: tuple[str, ...], json_path: Path | None, plot
     Frames are paired by frame_id, or by timestamp for nuscenes-360 (the release names frames by timestamp).
     """
     try:
+        for split in splits:
+            check_split(a, split)
+            check_split(b, split)
         with tqdm(unit="frame", dynamic_ncols=True, disable=None) as bar:
             comparison = compare_shard_sets(a, b, splits or None, progress=bar.update)
         if plot is not None:
             plot_psnr(comparison, plot)
     except OneBevError as error:
-        raise click.ClickException(str(error)) from None
+        raise user_error(error) from None
     click.echo(format_comparison(comparison))
     if json_path is not None:
         temporary = json_path.with_name(f".{json_path.name}.tmp-{os.getpid()}")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from cli.errors import OneLineGroup, user_error
 from cli.build import _build
 from stitcher.build import Part
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
@@ -17,7 +18,7 @@ from stitcher.sources.release import LAYOUTS
 RELEASE_GEOMETRY, RELEASE_CODEC, RELEASE_QUALITY = "paper", "jpeg", 95
 
 
-@click.group()
+@click.group(cls=OneLineGroup)
 def main() -> None:
     """Import what the OneBEV authors released: NuScenes-360 / DeepAccident-360 folders and trained weights."""
 
@@ -74,7 +75,7 @@ def checkpoint(source: Path, target: Path, preset: str | None) -> None:
         training, dataset, classes = CHECKPOINT_PRESETS[preset or _preset_of(authors.state_dict, source)]
         report = write_checkpoint(authors, target, training_preset=training, dataset=dataset, classes=classes)
     except OneBevError as error:
-        raise click.ClickException(str(error)) from None
+        raise user_error(error) from None
     meta = ", ".join(f"{k} {v}" for k, v in report.checkpoint.meta.items() if k in ("epoch", "iter"))
     click.echo(f"{source}: {report.tensors} tensors ({report.parameters:,} parameters) of {report.model_preset}"
                + (f", {meta}" if meta else ""))

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import click
 
+from cli.errors import OneLineCommand
 from onebev_model.model_config import list_presets
 from onebev_model.summary import format_table, preset_parameter_table
 
 
-@click.command()
+@click.command(cls=OneLineCommand)
 @click.argument("preset", type=click.Choice(list_presets()))
 def main(preset: str) -> None:
     """Print the parameter count of each component of the model PRESET and the total."""

@@ -8,7 +8,7 @@ import pytest
 from click.testing import CliRunner
 from test_data import write_toy_shards
 
-from cli import build, predict, show, stats, synth, train
+from cli import build, compare, import_, predict, show, stats, summary, synth, train
 from cli import eval as evaluate
 
 TOY = "{toy}"  # placeholders filled per test: a shard folder, and a fresh output path under tmp_path
@@ -40,6 +40,9 @@ CASES = {
     "build part": (build.main, "nuscenes", "--root", TOY, "--out", NEW, "--part", "2/2", "--part"),
     "build quality": (build.main, "deepaccident", "--root", TOY, "--out", NEW, "--quality", "0", "--quality"),
     "build root": (build.main, "deepaccident", "--root", NEW, "--out", NEW, "--root"),
+    "import range": (import_.main, "dataset", "--root", TOY, "--out", NEW, "--workers", "0", "--workers"),
+    "compare split": (compare.main, TOY, TOY, "--split", "nope", "--json", NEW, "--split"),
+    "summary choice": (summary.main, "onebev-huge", "onebev-huge"),
 }
 
 
