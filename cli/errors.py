@@ -1,11 +1,13 @@
 """How every command reports a refused input: one ``Error:`` line, never a traceback or a usage block.
 
-A bad flag (click's own checks, or a library message that starts with the flag, ``--name ...``) exits with
-status 2; a bad input file or folder with status 1. Commands check their flags before writing anything.
+A refused flag value exits with status 2: click's own checks, and library messages of the form
+``--flag VALUE: why``. Anything else, a bad input file or folder included (``--flag: PATH ...`` or
+``PATH: why``), exits with status 1. Commands check their flags before writing anything.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import click
@@ -20,10 +22,13 @@ class BadFlag(click.ClickException):
     exit_code = 2
 
 
+_REFUSED_VALUE = re.compile(r"--[a-z0-9-]+ [^:]")  # "--flag VALUE: why"
+
+
 def user_error(error: OneBevError) -> click.ClickException:
-    """The one-line CLI error for a library error: a bad flag when its message names one first, else input."""
+    """The one-line CLI error for a library error: a refused flag value (exit 2) or a bad input (exit 1)."""
     text = str(error)
-    return BadFlag(text) if text.startswith("--") else click.ClickException(text)
+    return BadFlag(text) if _REFUSED_VALUE.match(text) else click.ClickException(text)
 
 
 def _one_line(error: click.UsageError) -> click.ClickException:

@@ -43,7 +43,7 @@ def _load_frame(pano: Path | None, data: Path | None, split: str, index: int | N
         raise OneBevError("give --pano FILE, or --data OUT with --index I (and --split S)")
     dataset = ShardDataset.from_manifest(data, split, input_size)
     if not 0 <= index < len(dataset):
-        raise OneBevError(f"--index: {index} is outside 0..{len(dataset) - 1} of split {split!r} in {data}")
+        raise OneBevError(f"--index {index}: outside 0..{len(dataset) - 1} of split {split!r} in {data}")
     image, truth = dataset.frame(index)
     return image, truth, f"{split} frame {index}", read_manifest(data)["bev"]["range_m"]
 

@@ -10,7 +10,7 @@ import click
 from tqdm import tqdm
 
 from cli.errors import BadFlag, OneLineCommand, check_split, user_error
-from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help, resolve
+from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help
 from onebev_model.training import saved_config, train
 from stitcher.errors import OneBevError
 
@@ -91,9 +91,11 @@ def main(data: Path, preset: str | None, run_dir: Path, device: str, resume: boo
         if resume:
             base = saved_config(run_dir)
         elif preset is None:
-            raise OneBevError(f"--config: give a preset ({', '.join(PRESETS)}) or --resume")
+            raise BadFlag(f"--config: give a preset ({', '.join(PRESETS)}) or --resume")
+        elif preset not in PRESETS:
+            raise BadFlag(f"--config {preset}: unknown preset; choose one of {', '.join(PRESETS)}")
         else:
-            base = resolve(preset)
+            base = PRESETS[preset]
         cfg = _config_from_flags(base, given)
         check_split(data, cfg.train_split, "--train-split")
         if cfg.eval_every:
