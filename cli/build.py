@@ -12,7 +12,7 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from cli.errors import OneLineGroup, user_error
+from cli.errors import BadFlag, OneLineGroup, user_error
 from stitcher.build import (CODECS, GEOMETRIES, BuildOptions, BuildSummary, Part, PreparedBuild,
                             prepare_build, run_build, write_manifest_only)
 from stitcher.errors import OneBevError
@@ -84,7 +84,7 @@ def nuscenes(root: Path, version: str, drivable_area: str, class_set: str, min_v
              **common) -> None:
     """nuScenes -> nuScenes-360 (6 map classes [+ 2 object classes], the key frames of the chosen splits)."""
     if min_visibility is not None and class_set == "map":
-        raise click.UsageError("--min-visibility needs --classes map+objects")
+        raise BadFlag(f"--min-visibility {min_visibility}: needs --classes map+objects")
 
     def source() -> DataSource:
         from stitcher.sources.nuscenes import NuScenesSource  # imports the devkit (~1.5 s)

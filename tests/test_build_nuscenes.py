@@ -198,7 +198,7 @@ def test_map_and_objects_build(synth_root, devkit, reference_build, tmp_path) ->
 
 def test_object_options_are_checked_at_the_edge(synth_root, tmp_path) -> None:
     result = build(*common(synth_root, tmp_path / "out", "--min-visibility", "2"))
-    assert result.exit_code == 2 and "--min-visibility needs --classes map+objects" in result.output
+    assert result.exit_code == 2 and result.output.strip() == "Error: --min-visibility 2: needs --classes map+objects"
     result = build(*common(synth_root, tmp_path / "out", "--classes", "map+objects", "--min-visibility", "5"))
     assert result.exit_code == 2 and "--min-visibility" in result.output
     assert not (tmp_path / "out").exists()
