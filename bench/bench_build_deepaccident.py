@@ -1,6 +1,6 @@
-"""Whole-build speed of ``onebev-build deepaccident`` on synthetic 1600x900 frames, against the stitch floor.
+"""Whole-build speed of ``onebev-build deepaccident`` on synthetic 1600x900 frames, against two stitch floors.
 
-Same measurements as ``bench_build.py`` (whose floor and build timers it reuses), on the DeepAccident source, plus
+Same measurements as ``bench_build.py`` (whose floors and build timers it reuses), on the DeepAccident source, plus
 the two per-frame costs this source adds: planning (a calib pickle per frame) and the BEV label
 (a 1200x1200 npz), the label timed against the reference order of work (one-hot of 17 tags, then
 a 17-channel resize) in the same process.
@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from bench_build import BUILD_HEADER, build_rows, print_table
+from benchlib import load_average
 
 from stitcher.classes import DEEPACCIDENT_TAGS
 from stitcher.sources.deepaccident import DeepAccidentSource, bev_labels
@@ -46,6 +47,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="2 scenarios x 4 frames instead of 4 x 6")
     args = parser.parse_args()
     scenarios, per_scenario = (2, 4) if args.quick else (4, 6)
+    print(load_average("start"))
     with tempfile.TemporaryDirectory(prefix="bench-build-da-") as tmp:
         root = Path(tmp) / "root"
         make_deepaccident(root, scenarios_per_split={"train": scenarios - 1, "val": 1},
@@ -61,6 +63,7 @@ def main() -> None:
     print_table(BUILD_HEADER, rows)
     print(f"per frame: plan {plan_ms:.2f} ms (calib pickle + rig reuse); BEV npz read {read:.1f} ms; "
           f"label {fast:.2f} ms vs reference one-hot-then-resize {reference:.2f} ms ({reference / fast:.1f}x)")
+    print(load_average("end"))
 
 
 if __name__ == "__main__":

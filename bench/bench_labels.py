@@ -16,20 +16,19 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from stitcher import shards  # noqa: E402
-from stitcher.classes import NUSCENES_CLASSES  # noqa: E402
-from stitcher.sources.nuscenes_map import MapRasterizer  # noqa: E402
-from stitcher.sources.nuscenes_objects import rasterize_boxes  # noqa: E402
-from tests.test_nuscenes_map import LOCATION, MapJson, devkit_labels, pose, rect  # noqa: E402
+from benchlib import load_average
+
+from stitcher import shards
+from stitcher.classes import NUSCENES_CLASSES
+from stitcher.sources.nuscenes_map import MapRasterizer
+from stitcher.sources.nuscenes_objects import rasterize_boxes
+from stitcher.synth.map_builder import LOCATION, MapJson, devkit_labels, pose, rect
 
 PITCH_M = 60.0  # block + road
 ROAD_HALF_M = 6.0
@@ -93,10 +92,13 @@ def bench_map(blocks: int, frames: int, devkit_frames: int, tmp: Path) -> list[n
         assert np.array_equal(mine, ref), "MapRasterizer differs from the devkit"
     print(f"map: {blocks}x{blocks} blocks, {polygons} polygons, {len(city.tables['line'])} lines; "
           f"MapRasterizer load + index {load_s:.2f} s")
-    print(f"{'labels (6 classes)':<28}{'frames':>8}{'wall ms/f':>10}{'CPU ms/f':>10}{'speed-up':>10}")
-    print(f"{'devkit get_map_mask':<28}{devkit_frames:>8}{devkit[0]:>10.1f}{devkit[1]:>10.1f}{1.0:>10.1f}")
-    print(f"{'MapRasterizer (STRtree)':<28}{frames:>8}{ours[0]:>10.1f}{ours[1]:>10.1f}"
-          f"{devkit[1] / ours[1]:>10.1f}")
+    # steady: the labelling alone; whole: with the rasteriser's load + index spread over the frames.
+    whole = ours[0] + load_s * 1e3 / frames
+    print(f"{'labels (6 classes)':<28}{'frames':>8}{'whole wall ms/f':>16}{'wall ms/f':>10}{'CPU ms/f':>10}"
+          f"{'CPU speed-up':>13}")
+    print(f"{'devkit get_map_mask':<28}{devkit_frames:>8}{'-':>16}{devkit[0]:>10.1f}{devkit[1]:>10.1f}{1.0:>13.1f}")
+    print(f"{'MapRasterizer (STRtree)':<28}{frames:>8}{whole:>16.1f}{ours[0]:>10.1f}{ours[1]:>10.1f}"
+          f"{devkit[1] / ours[1]:>13.1f}")
     print(f"masks identical on {devkit_frames} frames; target <= {TARGET_MS:.0f} ms/frame (CPU): "
           f"{'met' if ours[1] <= TARGET_MS else 'MISSED'}")
     return labels, rasterizer, poses
@@ -151,7 +153,7 @@ def bench_shards(labels: list[np.ndarray], frames: int, tmp: Path) -> None:
     pano = rng.integers(0, 256, 1_500_000, dtype=np.uint8).tobytes()  # a q95 600x9600 JPEG is ~1-2 MB
     bevs = [labels[i % len(labels)] for i in range(frames)]
     print(f"\n{'shards, ' + str(frames) + ' frames':<28}{'write f/s':>10}{'bev f/s':>10}{'bev MB/s':>10}"
-          f"{'pano MB/s':>10}{'KB/label':>10}")
+          f"{'pano MB/s':>10}{'KB/label':>10}   (whole-run rates: one pass each, opening and commit included)")
     for option in (shards.BEV_COMPRESSION, ("lzf", None), ("gzip", 4)):
         path = tmp / f"shard-{option[0]}{option[1] or ''}.h5"
         with bev_compression(option):
@@ -181,12 +183,12 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smaller city and fewer frames")
     args = parser.parse_args()
     blocks, frames, devkit_frames, shard_frames = (18, 20, 3, 50) if args.quick else (20, 100, 10, 200)
-    print(f"load average (1, 5, 15 min) at start: {os.getloadavg()}")
+    print(load_average("start"))
     with tempfile.TemporaryDirectory() as tmp:
         labels, rasterizer, poses = bench_map(blocks, frames, devkit_frames, Path(tmp))
         bench_objects(rasterizer, poses)
         bench_shards(labels, shard_frames, Path(tmp))
-    print(f"load average (1, 5, 15 min) at end: {os.getloadavg()}")
+    print(load_average("end"))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ machine are noisy: the load average is printed with them.
 from __future__ import annotations
 
 import argparse
-import os
 import resource
 import statistics
 import time
@@ -21,6 +20,7 @@ from collections.abc import Callable
 import numba
 import torch
 import torch.nn.functional as F
+from benchlib import load_average
 
 from onebev_model import build_model
 from onebev_model.view_transform import SampleEmbed
@@ -53,11 +53,11 @@ def full_forward(repeats: int) -> list[tuple[str, str]]:
     with torch.no_grad():
         totals = timed(lambda: model(images), repeats)
     cpu_per_run = (time.process_time() - cpu_start) / repeats
-    best = min(totals)
+    best, whole = min(totals), statistics.fmean(totals)
     parts = ", ".join(f"{name} {spans[name]:.1f}" for name in ("backbone", "neck", "view_transform", "head"))
     return [
-        ("nuscenes forward 180x3200 bs1 (s)", f"{best:.1f}" + (f" (runs: {', '.join(f'{t:.1f}' for t in totals)})"
-                                                               if repeats > 1 else "")),
+        ("nuscenes forward 180x3200 bs1 (s)", f"best {best:.1f}, whole-run mean {whole:.1f}"
+         + (f" (runs: {', '.join(f'{t:.1f}' for t in totals)})" if repeats > 1 else "")),
         ("  CPU time per run, all threads (s)", f"{cpu_per_run:.1f}"),
         ("  last run per component (s)", parts),
         ("  peak RSS (GB): before / after", f"{rss_before:.2f} / {peak_rss_gb():.2f}"),
@@ -77,9 +77,11 @@ def tiny_training_step(steps: int) -> list[tuple[str, str]]:
         loss.backward()
         optimizer.step()
 
-    step()  # first-touch allocations
+    first = timed(step, 1)  # first-touch allocations: in the whole-run mean, not the steady figures
     times = timed(step, steps)
-    return [("tiny train step bs2 64x1024 (s)", f"median {statistics.median(times):.2f}, min {min(times):.2f}"),
+    whole = statistics.fmean(first + times)
+    return [("tiny train step bs2 64x1024 (s)", f"steady median {statistics.median(times):.2f}, min {min(times):.2f}; "
+                                                f"whole-run mean {whole:.2f}"),
             ("  peak RSS so far (GB)", f"{peak_rss_gb():.2f}")]
 
 
@@ -108,15 +110,15 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="one full-size forward, few repeats elsewhere")
     args = parser.parse_args()
     repeats = 1 if args.quick else 2
-    rows = [("torch / numba threads, load average",
-             f"{torch.get_num_threads()} / {numba.get_num_threads()}, {os.getloadavg()[0]:.1f}")]
+    print(load_average("start"))
+    rows = [("torch / numba threads", f"{torch.get_num_threads()} / {numba.get_num_threads()}")]
     rows += full_forward(repeats)
     rows += tiny_training_step(3 if args.quick else 10)
     rows += sample_embed_ratio(2 if args.quick else 5)
-    rows.append(("load average after", f"{os.getloadavg()[0]:.1f}"))
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         print(f"{name:<{width}}  {value}")
+    print(load_average("end"))
 
 
 if __name__ == "__main__":

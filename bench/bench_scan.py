@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import torch
+from benchlib import load_average
 
 from onebev_model.scan import selective_scan_fn, selective_scan_reference
 
@@ -81,9 +82,11 @@ def run_case(length: int, dim: int, backend: str, mode: str) -> dict[str, float]
 
 
 def in_subprocess(length: int, dim: int, backend: str, mode: str) -> dict[str, float]:
+    """``run_case`` in a fresh process; ``whole_s`` adds that process's whole wall time (start-up, inputs)."""
     spec = json.dumps([length, dim, backend, mode])
+    start = time.perf_counter()
     done = subprocess.run([sys.executable, __file__, "--case", spec], capture_output=True, text=True, check=True)
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return {**json.loads(done.stdout.strip().splitlines()[-1]), "whole_s": time.perf_counter() - start}
 
 
 def io_mib(length: int, dim: int) -> float:
@@ -94,15 +97,17 @@ def io_mib(length: int, dim: int) -> float:
 def scan_table(lengths: list[int], cases: list[tuple[str, str]]) -> None:
     dim = MODEL_SCANS["stage0"][1]
     print(f"dim {dim}, groups {GROUPS}, N {N_STATE}, batch 1, float32, {torch.get_num_threads()} threads")
-    print(f"{'L':>7} {'backend':>8} {'mode':>8} {'time s':>9} {'peak MiB':>9} {'in+out MiB':>10} {'vs naive':>9}")
+    print("time s: the scan alone (steady); whole s: its whole process (start-up, kernel load, inputs, the scan)")
+    print(f"{'L':>7} {'backend':>8} {'mode':>8} {'time s':>9} {'whole s':>8} {'peak MiB':>9} {'in+out MiB':>10}"
+          f" {'vs naive':>9}")
     for length in lengths:
         naive = {mode: in_subprocess(length, dim, "naive", mode) for mode in NAIVE_PREFIX}
         for backend, mode in [("naive", m) for m in NAIVE_PREFIX] + cases:
             result = naive[mode] if backend == "naive" else in_subprocess(length, dim, backend, mode)
             mark = "*" if result["extrapolated"] else " "
             ratio = naive[mode]["seconds"] / result["seconds"]
-            print(f"{length:>7} {backend:>8} {mode:>8} {result['seconds']:>8.2f}{mark} {result['peak_mib']:>8.0f}{mark}"
-                  f" {io_mib(length, dim):>10.0f} {ratio:>8.1f}x")
+            print(f"{length:>7} {backend:>8} {mode:>8} {result['seconds']:>8.2f}{mark} {result['whole_s']:>8.2f}"
+                  f" {result['peak_mib']:>8.0f}{mark} {io_mib(length, dim):>10.0f} {ratio:>8.1f}x")
 
 
 def model_table(backend: str) -> None:
@@ -126,10 +131,12 @@ def main() -> None:
     if args.case:
         print(json.dumps(run_case(*json.loads(args.case))))
         return
+    print(load_average("start"))
     torch_cases = [("torch", "fwd")] if args.quick else [("torch", "fwd"), ("torch", "fwd+bwd")]
     cases = [("numba", "fwd"), ("numba", "fwd+bwd"), *torch_cases]
     scan_table([36_000] if args.quick else [9_000, 36_000, 40_000], cases)
     model_table("numba")
+    print(load_average("end"))
 
 
 if __name__ == "__main__":

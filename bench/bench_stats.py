@@ -19,6 +19,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from benchlib import load_average
 
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.shards import ShardReader, ShardWriter, make_manifest, read_manifest, shard_relpath, write_manifest
@@ -76,15 +77,17 @@ def write_bench_set(out_dir: Path, frames: int) -> None:
     write_manifest(out_dir, manifest)
 
 
-def best_of(repeats: int, run) -> tuple[float, float]:
-    """(wall, CPU) seconds of the fastest of ``repeats`` runs. The CPU time of this single-threaded
-    process is its one-core cost even when other jobs share the cores; wall time is what a user waits."""
+def best_of(repeats: int, run) -> tuple[float, float, float]:
+    """(wall, CPU) seconds of the fastest of ``repeats`` runs (steady), and the mean wall of all (whole run).
+
+    The CPU time of this single-threaded process is its one-core cost even when other jobs share the cores;
+    wall time is what a user waits."""
     times = []
     for _ in range(repeats):
         wall, cpu = time.perf_counter(), time.process_time()
         run()
         times.append((time.perf_counter() - wall, time.process_time() - cpu))
-    return min(times)
+    return (*min(times), sum(wall for wall, _ in times) / len(times))
 
 
 # HDF5 filters to compare for the bev dataset (the shard format uses BEV_COMPRESSION, gzip level 1).
@@ -121,6 +124,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=5000, help="frames in the shard set (>= 5000)")
     parser.add_argument("--out", type=Path, default=Path("bench-out/stats-shards"))
     args = parser.parse_args()
+    print(load_average("start"))
     start = time.perf_counter()
     write_bench_set(args.out, args.frames)
     print(f"shard set: {args.frames} frames in {args.out} (ready in {time.perf_counter() - start:.1f} s)")
@@ -140,14 +144,17 @@ def main() -> None:
         ("  count pixels only (in memory)", best_of(repeats, lambda: class_pixels(chunk)), len(chunk)),
     ]
     print(f"threads: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}; target {TARGET_FPS} frames/s")
-    print(f"{'stage':<34} {'wall s':>8} {'frames/s':>10} {'CPU s':>8} {'frames/CPU-s':>13}")
-    for name, (wall, cpu), frames in rows:
-        print(f"{name:<34} {wall:>8.3f} {frames / wall:>10,.0f} {cpu:>8.3f} {frames / max(cpu, 1e-9):>13,.0f}")
+    print(f"best of {repeats} runs (steady) and the mean of all of them (whole run)")
+    print(f"{'stage':<34} {'wall s':>8} {'frames/s':>10} {'frames/s whole':>15} {'CPU s':>8} {'frames/CPU-s':>13}")
+    for name, (wall, cpu, mean_wall), frames in rows:
+        print(f"{name:<34} {wall:>8.3f} {frames / wall:>10,.0f} {frames / mean_wall:>15,.0f} {cpu:>8.3f}"
+              f" {frames / max(cpu, 1e-9):>13,.0f}")
     fps = args.frames / rows[0][1][1]
     print(f"one core: nuScenes-360 (34,149 frames) in {34149 / fps:.1f} CPU-s, "
           f"{'meets' if fps >= TARGET_FPS else 'MISSES'} the {TARGET_FPS} frames/s target")
     if not args.quick:
         filter_table(paths[0], repeats)
+    print(load_average("end"))
 
 
 if __name__ == "__main__":

@@ -17,27 +17,34 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from benchlib import load_average
+
 from stitcher.synth import Scene, make_deepaccident, make_nuscenes, make_world, render_camera, render_panorama
 from stitcher.synth.rig import nuscenes_rig
 
 
-def _timed_make(make, **kwargs) -> tuple[int, float]:
+def _timed_make(make, **kwargs) -> tuple[int, float, float | None]:
+    """(frames, seconds, None) of one whole dataset written end to end."""
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
         summary = make(Path(out), **kwargs)
-        return summary.get("samples", summary.get("frames")), time.perf_counter() - start
+        return summary.get("samples", summary.get("frames")), time.perf_counter() - start, None
 
 
-def _timed_pano_make() -> tuple[int, float]:
+def _timed_pano_make() -> tuple[int, float, float | None]:
     with tempfile.TemporaryDirectory() as pano:
         return _timed_make(make_nuscenes, scenes=1, frames_per_scene=1, gt_pano_dir=pano)
 
 
-def _timed_renders(count: int, render: Callable[[int], object]) -> tuple[int, float]:
+def _timed_renders(count: int, render: Callable[[int], object]) -> tuple[int, float, float | None]:
+    """(images, seconds, images/s after the first image) of ``count`` renders (steady: None for one image)."""
     start = time.perf_counter()
-    for k in range(count):
+    render(0)
+    first = time.perf_counter()
+    for k in range(1, count):
         render(k)
-    return count, time.perf_counter() - start
+    end = time.perf_counter()
+    return count, end - start, (count - 1) / (end - first) if count > 1 else None
 
 
 def main() -> None:
@@ -45,6 +52,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer frames per case")
     args = parser.parse_args()
     frames = 2 if args.quick else 8
+    print(load_average("start"))
     _timed_make(make_nuscenes, scenes=1, frames_per_scene=1, image_size=(64, 36))  # warm-up
     world = make_world("singapore-onenorth", 0)
     scene, rig = Scene(world), nuscenes_rig((1600, 900))
@@ -67,10 +75,13 @@ def main() -> None:
         ("render camera 1600x900", lambda: _timed_renders(6 if args.quick else 12, camera)),
         ("render panorama 600x9600", lambda: _timed_renders(1 if args.quick else 3, panorama)),
     ]
-    print(f"{'case':<30} {'items':>6} {'seconds':>8} {'items/s':>9}  (items: frames or images)")
+    print("items: frames or images; whole: all of the row's items, the first included; steady: after the first")
+    print(f"{'case':<30} {'items':>6} {'seconds':>8} {'items/s whole':>14} {'items/s steady':>15}")
     for name, run in cases:
-        count, seconds = run()
-        print(f"{name:<30} {count:>6} {seconds:>8.2f} {count / seconds:>9.2f}", flush=True)
+        count, seconds, steady = run()
+        steady_text = "-" if steady is None else f"{steady:.2f}"
+        print(f"{name:<30} {count:>6} {seconds:>8.2f} {count / seconds:>14.2f} {steady_text:>15}", flush=True)
+    print(load_average("end"))
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from benchlib import load_average
 
 from onebev_model import OneBEV
 from onebev_model.data import ShardDataset, collate
@@ -50,15 +51,15 @@ def write_shard(path: Path, frames: int) -> None:
         writer.commit()
 
 
-def per_second(work: Callable[[int], object], count: int, repeats: int) -> float:
-    """Best-of-``repeats`` rate of calling ``work(i)`` for i in range(count)."""
-    best = float("inf")
+def per_second(work: Callable[[int], object], count: int, repeats: int) -> tuple[float, float]:
+    """Rates of calling ``work(i)`` for i in range(count): best of ``repeats`` (steady), and over all of them."""
+    times = []
     for _ in range(repeats):
         start = time.perf_counter()
         for i in range(count):
             work(i)
-        best = min(best, time.perf_counter() - start)
-    return count / best
+        times.append(time.perf_counter() - start)
+    return count / min(times), count * repeats / sum(times)
 
 
 def bench_loading(frames: int, repeats: int) -> list[tuple[str, str]]:
@@ -74,8 +75,10 @@ def bench_loading(frames: int, repeats: int) -> list[tuple[str, str]]:
         megabytes = statistics.mean(len(e) for e in encoded) / 1e6
     size = f"{PAPER_INPUT[0]}x{PAPER_INPUT[1]}"
     return [
-        (f"JPEG decode 600x9600 only (baseline, {megabytes:.1f} MB/frame)", f"{decode:.1f} /s"),
-        (f"sample: read + decode + resize to {size} + labels", f"{sample:.1f} /s ({sample / decode:.2f}x baseline)"),
+        (f"JPEG decode 600x9600 only (baseline, {megabytes:.1f} MB/frame)",
+         f"{decode[0]:.1f} /s steady, {decode[1]:.1f} /s whole run"),
+        (f"sample: read + decode + resize to {size} + labels",
+         f"{sample[0]:.1f} /s steady ({sample[0] / decode[0]:.2f}x baseline), {sample[1]:.1f} /s whole run"),
     ]
 
 
@@ -97,10 +100,11 @@ def bench_step(steps: int) -> list[tuple[str, str]]:
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         times.append(time.perf_counter() - start)
-    step = statistics.median(times[1:])
+    step, whole = statistics.median(times[1:]), statistics.fmean(times)
     size = f"{cfg.model.input_size[0]}x{cfg.model.input_size[1]}"
     return [(f"tiny train step, batch 2, {size}, {torch.get_num_threads()} threads (median of {steps})",
-             f"{step:.2f} s ({2 / step:.2f} samples/s)")]
+             f"{step:.2f} s ({2 / step:.2f} samples/s) steady; whole run, first step included: {2 / whole:.2f} "
+             f"samples/s")]
 
 
 def main() -> None:
@@ -108,11 +112,13 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer frames and steps")
     args = parser.parse_args()
     frames, repeats, steps = (6, 1, 2) if args.quick else (24, 3, 5)
+    print(load_average("start"))
     rows = bench_loading(frames, repeats) + bench_step(steps)
     width = max(len(name) for name, _ in rows)
     print(f"{'measure':<{width}}  result")
     for name, value in rows:
         print(f"{name:<{width}}  {value}")
+    print(load_average("end"))
 
 
 if __name__ == "__main__":

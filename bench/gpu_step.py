@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import torch
+from benchlib import load_average
 
 from onebev_model import build_model
 from onebev_model.scan import scan_backend
@@ -73,7 +74,8 @@ def training_steps(model: torch.nn.Module, device: torch.device, batch: int, siz
         synchronize(device)
         times.append(time.perf_counter() - start)
         losses.append(loss.item())
-    result = {"step_s_median": statistics.median(times[1:]), "step_s_first": times[0],
+    result = {"step_s_median": statistics.median(times[1:]), "step_s_whole_mean": statistics.fmean(times),
+              "step_s_first": times[0],
               "loss_first": losses[0], "loss_last": losses[-1]}
     if device.type == "cuda":
         result["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
@@ -90,6 +92,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
     args = parser.parse_args()
 
+    print(load_average("start"))
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device visible (use --device cpu --small to exercise the script)")
@@ -111,6 +114,7 @@ def main() -> None:
         print(f"{name:<{width}}  {value}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
+    print(load_average("end"))
 
 
 if __name__ == "__main__":
