@@ -180,7 +180,9 @@ def main() -> None:
     if args.worker is not None:
         print(json.dumps(worker(args.worker, args.frames)))
         return
-    print(f"load average at start: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    from benchlib import load_average  # here, not at the top: the worker's memory is what is measured
+
+    print(load_average("start"))
     frames = 25 if args.quick else 100
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -208,7 +210,7 @@ def main() -> None:
     memory_ok, time_ok = report["peak"] <= TARGET_MB, report["cpu_ms"] <= TARGET_MS
     print(f"targets: peak <= {TARGET_MB:.0f} MB per worker: {'met' if memory_ok else 'MISSED'}; "
           f"<= {TARGET_MS:.0f} ms per frame (CPU): {'met' if time_ok else 'MISSED'}")
-    print(f"load average at end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(load_average("end"))
 
 
 if __name__ == "__main__":
