@@ -106,7 +106,8 @@ def scan_table(lengths: list[int], cases: list[tuple[str, str]]) -> None:
             result = naive[mode] if backend == "naive" else in_subprocess(length, dim, backend, mode)
             mark = "*" if result["extrapolated"] else " "
             ratio = naive[mode]["seconds"] / result["seconds"]
-            print(f"{length:>7} {backend:>8} {mode:>8} {result['seconds']:>8.2f}{mark} {result['whole_s']:>8.2f}"
+            whole = "-" if result["extrapolated"] else f"{result['whole_s']:.2f}"  # a prefix ran, not L
+            print(f"{length:>7} {backend:>8} {mode:>8} {result['seconds']:>8.2f}{mark} {whole:>8}"
                   f" {result['peak_mib']:>8.0f}{mark} {io_mib(length, dim):>10.0f} {ratio:>8.1f}x")
 
 
