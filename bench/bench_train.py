@@ -28,24 +28,18 @@ from onebev_model.data import ShardDataset, collate
 from onebev_model.training_config import PRESETS
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
+from stitcher.procedural_shards import photo_like_panorama
 from stitcher.shards import ShardReader, ShardWriter
 
 PAPER_INPUT = PRESETS["nuscenes-360"].model.input_size
-
-
-def photo_like_panorama(rng: np.random.Generator) -> np.ndarray:
-    """A 600x9600 BGR image with smooth structure plus sensor-like noise (JPEG cost depends on content)."""
-    coarse = rng.integers(0, 256, size=(PANO_HEIGHT // 20, PANO_WIDTH // 20, 3), dtype=np.uint8)
-    smooth = cv2.resize(coarse, (PANO_WIDTH, PANO_HEIGHT), interpolation=cv2.INTER_CUBIC)
-    noise = rng.normal(0, 6, size=smooth.shape)
-    return np.clip(smooth + noise, 0, 255).astype(np.uint8)
 
 
 def write_shard(path: Path, frames: int) -> None:
     rng = np.random.default_rng(0)
     with ShardWriter(path, dataset="nuscenes-360", split="train", classes=NUSCENES_CLASSES) as writer:
         for k in range(frames):
-            jpeg = cv2.imencode(".jpg", photo_like_panorama(rng), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+            jpeg = cv2.imencode(".jpg", photo_like_panorama(rng, PANO_HEIGHT, PANO_WIDTH),
+                                [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
             bev = (rng.random((len(NUSCENES_CLASSES), 200, 200)) < 0.2).astype(np.uint8)
             writer.append(pano=jpeg, bev=bev, frame_id=f"f{k}", scene="s", timestamp=k)
         writer.commit()

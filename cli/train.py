@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable
 from pathlib import Path
 from typing import TypeVar
@@ -78,14 +79,19 @@ def _config_from_flags(base: TrainConfig, given: dict[str, str]) -> TrainConfig:
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--resume", is_flag=True, help="continue exactly where RUN/last.pt stopped")
 @click.option("--pretrained", type=click.Path(path_type=Path, dir_okay=False), default=None,
-              help="VMamba-T ImageNet checkpoint (vssmtiny_dp01_ckpt_epoch_292.pth) for the backbone")
+              help="VMamba-T ImageNet checkpoint (vssmtiny_dp01_ckpt_epoch_292.pth) for the backbone "
+                   "(the paper presets need it, or --from-scratch)")
+@click.option("--from-scratch", is_flag=True, help="start the paper presets from a random backbone instead")
 @_override_options
 def main(data: Path, preset: str | None, run_dir: Path, device: str, resume: bool, pretrained: Path | None,
-         **overrides: str | None) -> None:
+         from_scratch: bool, **overrides: str | None) -> None:
     """Train OneBEV on the shards in DATA, writing checkpoints and logs into RUN.
 
-    Multi-GPU: torchrun --nproc-per-node 4 $(which onebev-train) ... (batch size is per GPU).
+    Multi-GPU: torchrun --nproc-per-node 4 $(which onebev-train) ... (--batch-size is per GPU; the
+    paper presets keep a global batch of 8 by accumulating gradients on fewer GPUs).
     """
+    if pretrained and from_scratch:
+        raise BadFlag("--from-scratch: excludes --pretrained (a backbone is either loaded or random)")
     given = {name: text for name, text in overrides.items() if text is not None}
     try:
         if resume:
@@ -97,6 +103,8 @@ def main(data: Path, preset: str | None, run_dir: Path, device: str, resume: boo
         else:
             base = PRESETS[preset]
         cfg = _config_from_flags(base, given)
+        if not resume and (pretrained or from_scratch):
+            cfg = dataclasses.replace(cfg, pretrained_backbone=not from_scratch)
         check_split(data, cfg.train_split, "--train-split")
         if cfg.eval_every:
             check_split(data, cfg.val_split, "--val-split")

@@ -247,7 +247,11 @@ def train(
 ) -> dict[str, Any]:
     """Train on the shard folder ``data_dir``, writing into ``run_dir``; returns the last evaluation
     summary on rank 0 (``{}`` if none ran, and on other ranks). ``resume`` continues from
-    ``run_dir/last.pt``; ``pretrained`` loads the VMamba-T ImageNet weights into a fresh backbone."""
+    ``run_dir/last.pt``; ``pretrained`` loads the VMamba-T ImageNet weights into a fresh backbone, and a
+    fresh run of a configuration with ``pretrained_backbone`` refuses to start without it."""
+    if cfg.pretrained_backbone and pretrained is None and not resume:
+        raise OneBevError("--pretrained FILE or --from-scratch needed: this preset starts from the ImageNet VMamba-T "
+                          "backbone (vssmtiny_dp01_ckpt_epoch_292.pth) as the paper's runs did, never a random one")
     runtime = start_runtime(device)
     try:
         return _train(Path(data_dir), Path(run_dir), cfg, runtime, resume, pretrained, reporter)
@@ -279,7 +283,9 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
                         collate_fn=collate, worker_init_fn=worker_init, pin_memory=device.type == "cuda")
     if len(loader) == 0:
         raise DataError(f"{data_dir}: split {cfg.train_split!r} has no frames")
-    steps_per_epoch = math.ceil(len(loader) / cfg.accum_steps)
+    accum_steps = cfg.accumulation(runtime.world_size)
+    global_batch = cfg.batch_size * runtime.world_size * accum_steps
+    steps_per_epoch = math.ceil(len(loader) / accum_steps)
 
     # ---- model, optimiser, schedule, scaler
     model = OneBEV(cfg.model)
@@ -325,6 +331,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
         config_record = {
             "train": cfg.to_dict(), "data": str(data_dir), "dataset": manifest["dataset"], "classes": classes,
             "world_size": runtime.world_size, "device": str(device), "steps_per_epoch": steps_per_epoch,
+            "global_batch": global_batch, "accum_steps": accum_steps,
             "torch": torch.__version__, "python": platform.python_version(),
         }
         (run_dir / "config.json").write_text(json.dumps(config_record, indent=2) + "\n")
@@ -335,6 +342,9 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
             loss_log.write_text("epoch,step,loss,lr\n")
         tensorboard = open_tensorboard(run_dir)
 
+    preset_batch = "" if cfg.global_batch in (None, global_batch) else f" (not the configured {cfg.global_batch})"
+    reporter.info(f"global batch {global_batch}{preset_batch} = {cfg.batch_size} per process x {runtime.world_size} "
+                  f"process(es) x {accum_steps} accumulation step(s); {steps_per_epoch} optimiser steps per epoch")
     summary: dict[str, Any] = {}
     while epoch < cfg.epochs:
         # ---- one epoch of training
@@ -345,8 +355,8 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
         group_loss, rows, epoch_losses = 0.0, [], []
         bar = reporter.progress(batches(loader), len(loader), f"epoch {epoch + 1}/{cfg.epochs}")
         for micro, batch in enumerate(bar):
-            group_start = micro - micro % cfg.accum_steps
-            group_size = min(cfg.accum_steps, len(loader) - group_start)
+            group_start = micro - micro % accum_steps
+            group_size = min(accum_steps, len(loader) - group_start)
             last_micro = micro + 1 == group_start + group_size
             images = batch["image"].to(device, non_blocking=True)
             targets = batch["bev"].to(device, non_blocking=True)

@@ -7,8 +7,13 @@ eval, predict and resume read it back from there. Command-line overrides are app
 :func:`apply_overrides`, to the training fields and to the few model fields that have a flag.
 
 The paper presets reproduce the authors' released schedules (spec/model.md section 1.7): AdamW,
-linear warm-up from 0.1x then cosine to 0, per optimiser step, 50 epochs, batch 2 per GPU, input
-180x3200. ``tiny`` is sized for the CPU demo and the tests.
+linear warm-up from 0.1x then cosine to 0, per optimiser step, 50 epochs, input 180x3200, and their
+batch: 4 GPUs x 2 = a global batch of 8 frames per optimiser step. A preset states the global batch
+and the per-process batch; the gradient accumulation follows from the number of processes
+(:meth:`TrainConfig.accumulation`: 4 micro-steps on one GPU, 1 on four) unless ``accum_steps`` is
+set. They also start from the ImageNet VMamba-T backbone, as the paper's runs did, so a run needs
+that checkpoint or an explicit choice of a random backbone (``pretrained_backbone``). ``tiny`` is
+sized for the CPU demo and the tests.
 """
 
 from __future__ import annotations
@@ -50,8 +55,13 @@ class TrainConfig:
     warmup_epochs: float = field(metadata=_help("linear warm-up length in epochs"))
     cosine_epochs: float = field(metadata=_help("cosine decay length in epochs, after the warm-up"))
     batch_size: int = field(default=2, metadata=_help("training frames per process and micro-step"))
+    global_batch: int | None = field(
+        default=None, metadata=_help("frames per optimiser step over all processes; sets the accumulation")
+    )
     eval_batch_size: int = field(default=1, metadata=_help("frames per evaluation forward"))
-    accum_steps: int = field(default=1, metadata=_help("micro-steps accumulated per optimiser step"))
+    accum_steps: int | None = field(
+        default=None, metadata=_help("micro-steps per optimiser step (default: global-batch / (batch-size x GPUs))")
+    )
     warmup_factor: float = field(default=0.1, metadata=_help("learning-rate factor at step 0"))
     betas: tuple[float, float] = field(default=(0.9, 0.999), metadata=_help("AdamW betas, e.g. 0.9,0.999"))
     weight_decay: float = field(default=0.01, metadata=_help("AdamW weight decay, on all parameters"))
@@ -66,11 +76,15 @@ class TrainConfig:
     train_split: str = field(default="train", metadata=_help("split trained on"))
     val_split: str = field(default="val", metadata=_help("split evaluated after each epoch"))
     eval_every: int = field(default=1, metadata=_help("evaluate and keep best.pt every N epochs (0 = never)"))
+    pretrained_backbone: bool = False
+    """The run starts from ImageNet VMamba-T weights: training then needs ``--pretrained FILE``
+    (``--from-scratch`` sets this False, and the record says so)."""
 
     def __post_init__(self) -> None:
         problems = []
-        if self.epochs < 1 or self.batch_size < 1 or self.eval_batch_size < 1 or self.accum_steps < 1:
-            problems.append("epochs, batch-size, eval-batch-size and accum-steps must be >= 1")
+        optional = [count for count in (self.accum_steps, self.global_batch) if count is not None]
+        if min(self.epochs, self.batch_size, self.eval_batch_size, *optional) < 1:
+            problems.append("epochs, batch-size, global-batch, eval-batch-size and accum-steps must be >= 1")
         if not isinstance(self.model, ModelConfig):
             problems.append(f"model must be a ModelConfig, got {type(self.model).__name__}")
         elif self.shift_augment and self.model.input_size[1] % 4:
@@ -102,6 +116,19 @@ class TrainConfig:
         model = ModelConfig(**values.pop("model"))
         return cls(model=model, **{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
+    def accumulation(self, world_size: int) -> int:
+        """Micro-steps per optimiser step with ``world_size`` processes: ``accum_steps`` when set, else
+        ``global_batch / (batch_size x world_size)`` (1 without a global batch)."""
+        if self.accum_steps is not None:
+            return self.accum_steps
+        if self.global_batch is None:
+            return 1
+        per_micro_step = self.batch_size * world_size
+        if self.global_batch % per_micro_step:
+            raise OneBevError(f"--global-batch {self.global_batch} is not a multiple of --batch-size {self.batch_size} "
+                              f"x {world_size} process(es); change one of them or set --accum-steps")
+        return self.global_batch // per_micro_step
+
     def for_classes(self, num_classes: int) -> TrainConfig:
         """This run with a network predicting ``num_classes`` classes (the data set decides them)."""
         return dataclasses.replace(self, model=dataclasses.replace(self.model, num_classes=num_classes))
@@ -121,10 +148,13 @@ def _preset(model_preset: str, model: dict[str, typing.Any] | None = None, **tra
     return TrainConfig(model_preset=model_preset, model=preset_config(model_preset, **(model or {})), **training)
 
 
+_PAPER = {"epochs": 50, "batch_size": 2, "global_batch": 8, "pretrained_backbone": True}
+"""What both paper presets share: 4 GPUs x 2 frames per optimiser step, from the ImageNet backbone."""
+
 PRESETS: dict[str, TrainConfig] = {
     # spec/model.md 1.7: warm-up over epochs [0, 22), cosine over [22, 50); input 180x3200 (the model presets').
-    "nuscenes-360": _preset("onebev-nuscenes", epochs=50, lr=5e-4, warmup_epochs=22, cosine_epochs=28),
-    "deepaccident-360": _preset("onebev-deepaccident", epochs=50, lr=8e-4, warmup_epochs=2, cosine_epochs=48),
+    "nuscenes-360": _preset("onebev-nuscenes", lr=5e-4, warmup_epochs=22, cosine_epochs=28, **_PAPER),
+    "deepaccident-360": _preset("onebev-deepaccident", lr=8e-4, warmup_epochs=2, cosine_epochs=48, **_PAPER),
     # Sized so that the demo's synthetic nuScenes-360 set (onebev-synth --frames-per-scene 24, v1.0-mini
     # splits, 192 + 48 frames) is learnt in a few minutes on 2 CPU cores. Mirroring doubles the few
     # layouts; measured on that set it beats no augmentation and also shifting by 90 degrees.

@@ -22,7 +22,7 @@ from onebev_model.training import batches
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.panorama import column_azimuth
-from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
+from stitcher.procedural_shards import write_procedural_shards
 
 BEV = 200
 
@@ -53,30 +53,9 @@ def toy_frame(rng: np.random.Generator, pano_size: tuple[int, int]) -> tuple[np.
 def write_toy_shards(out_dir: Path, frames: dict[str, int], pano_size: tuple[int, int] = (48, 768),
                      shard_size: int = 4, seed: int = 0) -> Path:
     """Write a complete shard folder (shards + manifest) of toy frames; returns ``out_dir``."""
-    rng = np.random.default_rng(seed)
-    splits = {}
-    for split, count in frames.items():
-        shards = []
-        for index, start in enumerate(range(0, count, shard_size)):
-            relpath = shard_relpath(split, index)
-            size = min(shard_size, count - start)
-            with ShardWriter(out_dir / relpath, dataset="nuscenes-360", split=split,
-                             classes=NUSCENES_CLASSES) as writer:
-                for k in range(start, start + size):
-                    pano, bev = toy_frame(rng, pano_size)
-                    writer.append(pano=cv2.imencode(".jpg", pano)[1].tobytes(), bev=bev,
-                                  frame_id=f"{split}-{k}", scene=f"scene-{k // 2}", timestamp=k)
-                digest = writer.commit()
-            shards.append({"file": relpath, "frames": size, "sha256": digest})
-        splits[split] = {"frames": count, "scenes": (count + 1) // 2, "shards": shards}
-    manifest = make_manifest(
-        dataset="nuscenes-360", classes=NUSCENES_CLASSES,
-        panorama={"height": pano_size[0], "width": pano_size[1], "codec": "jpeg", "quality": 95,
-                  "geometry": "toy"},
-        bev={"size": [BEV, BEV], "resolution_m": 0.5, "range_m": [-50, 50, -50, 50]},
-        splits=splits, skipped=[], source={"toy": True})
-    write_manifest(out_dir, manifest)
-    return out_dir
+    return write_procedural_shards(out_dir, frames, dataset="nuscenes-360", classes=NUSCENES_CLASSES,
+                                   pano_size=pano_size, bev_size=(BEV, BEV), shard_frames=shard_size, seed=seed,
+                                   frame=lambda rng: toy_frame(rng, pano_size))
 
 
 @pytest.fixture(scope="module")

@@ -72,6 +72,7 @@ def test_presets_follow_the_released_schedules():
     assert (deep.lr, deep.warmup_epochs, deep.cosine_epochs, deep.epochs) == (8e-4, 2, 48, 50)
     for cfg in (nuscenes, deep):
         assert cfg.model.input_size == (180, 3200) and cfg.batch_size == 2 and cfg.grad_clip == 35
+        assert cfg.global_batch == 8 and cfg.amp == "bf16"
         assert cfg.warmup_factor == 0.1 and cfg.weight_decay == 0.01 and cfg.betas == (0.9, 0.999)
 
 
@@ -145,6 +146,34 @@ def test_train_command_errors_are_one_line(toy, tmp_path):
     bad_data = runner.invoke(train_main, ["--data", str(tmp_path), "--config", "tiny", "--out", str(tmp_path)])
     assert bad_data.exit_code != 0 and "manifest.json" in bad_data.output
     assert all(len(r.output.strip().splitlines()) == 1 for r in (unknown, nothing, no_checkpoint, bad_data))
+
+
+def test_paper_presets_refuse_to_start_without_a_backbone_choice(toy, tmp_path):
+    runner = CliRunner()
+    run = tmp_path / "run"
+    splits = ["--train-split", "mini_train", "--val-split", "mini_val"]
+    silent = runner.invoke(train_main, ["--data", str(toy), "--config", "nuscenes-360", "--out", str(run), *splits])
+    assert silent.exit_code == 2 and len(silent.output.strip().splitlines()) == 1
+    assert "--pretrained FILE" in silent.output and "--from-scratch" in silent.output
+    assert not run.exists()
+    both = runner.invoke(train_main, ["--data", str(toy), "--config", "deepaccident-360", "--out", str(run),
+                                      "--pretrained", str(tmp_path / "w.pth"), "--from-scratch", *splits])
+    assert both.exit_code == 2 and "--from-scratch: excludes --pretrained" in both.output and not run.exists()
+    assert len(both.output.strip().splitlines()) == 1
+
+
+def test_from_scratch_paper_run_accumulates_to_the_global_batch_and_says_so(toy, tmp_path):
+    """The paper preset (global batch 8, 2 per process) on one process: 4 micro-steps per optimiser step."""
+    options = ["--model", "onebev-tiny", "--input-size", "32x512", "--epochs", "1", "--eval-every", "0",
+               "--num-workers", "0", "--train-split", "mini_train"]
+    result = CliRunner().invoke(train_main, ["--data", str(toy), "--config", "nuscenes-360", "--out", str(tmp_path),
+                                             "--from-scratch", "--device", "cpu", *options])
+    assert result.exit_code == 0, result.output
+    assert "global batch 8 = 2 per process x 1 process(es) x 4 accumulation step(s)" in result.output
+    record = json.loads((tmp_path / "config.json").read_text())
+    assert (record["global_batch"], record["accum_steps"], record["steps_per_epoch"]) == (8, 4, 1)
+    assert record["train"]["pretrained_backbone"] is False and record["train"]["global_batch"] == 8
+    assert len(losses(tmp_path)) == 1  # 4 frames = 2 micro-steps: one (short) optimiser step
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error given when no GPU is present")

@@ -20,7 +20,7 @@ V01_TRAIN = {"model": "onebev-tiny", "input_size": [32, 512], "epochs": 3, "lr":
              "seed": 0, "shift_augment": False, "mirror_augment": True, "train_split": "mini_train",
              "val_split": "mini_val", "eval_every": 1, "normalization": None, "drop_path_rate": 0.5}
 V01_OPTIONS = {"input_size": "32x512", "epochs": "3", "num_workers": "0", "warmup_epochs": "0",
-               "cosine_epochs": "6", "drop_path_rate": "0.5", "eval_every": "1"}
+               "cosine_epochs": "6", "drop_path_rate": "0.5", "eval_every": "1", "accum_steps": "1"}
 
 
 def test_presets_hold_their_model_presets_config():
@@ -78,3 +78,24 @@ def test_a_v01_record_reads_as_the_same_run():
 def test_overrides_apply_to_a_read_back_run():
     cfg = apply_overrides(TrainConfig.from_dict(V01_TRAIN), {"epochs": "5", "input_size": "64x1024"})
     assert cfg.epochs == 5 and cfg.model.input_size == (64, 1024) and cfg.model.drop_path_rate == 0.5
+
+
+def test_paper_presets_keep_the_global_batch_of_8_whatever_the_gpu_count():
+    for name in ("nuscenes-360", "deepaccident-360"):
+        cfg = PRESETS[name]
+        assert (cfg.global_batch, cfg.batch_size, cfg.accum_steps, cfg.pretrained_backbone) == (8, 2, None, True)
+        assert [cfg.accumulation(gpus) for gpus in (1, 2, 4)] == [4, 2, 1]
+        with pytest.raises(OneBevError, match="--global-batch 8 is not a multiple of --batch-size 2 x 3"):
+            cfg.accumulation(3)
+    assert resolve("nuscenes-360", {"accum_steps": "3"}).accumulation(4) == 3  # an explicit choice wins
+    assert resolve("nuscenes-360", {"batch_size": "1"}).accumulation(1) == 8
+    assert PRESETS["tiny"].global_batch is None and PRESETS["tiny"].accumulation(2) == 1
+    with pytest.raises(OneBevError, match="global-batch"):
+        resolve("tiny", {"global_batch": "0"})
+
+
+@settings(max_examples=40, deadline=None)
+@given(batch=st.integers(1, 8), world=st.integers(1, 8), accum=st.integers(1, 8))
+def test_accumulation_recovers_the_global_batch(batch, world, accum):
+    cfg = resolve("tiny", {"batch_size": str(batch), "global_batch": str(batch * world * accum)})
+    assert cfg.accumulation(world) == accum
