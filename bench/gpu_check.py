@@ -208,9 +208,11 @@ def check_step(sizes: Sizes, device: torch.device) -> dict[str, Any]:
 
 
 def check_agreement(sizes: Sizes, device: torch.device) -> dict[str, Any]:
-    """Same weights, same input: CPU fp32 vs ``device`` fp32 (TF32 off), logits and selected gradients."""
+    """Same weights, same input: CPU fp32 vs ``device`` fp32 (TF32 off), logits and selected gradients.
+
+    In eval mode, so that stochastic depth draws nothing and both sides compute the same function."""
     torch.manual_seed(0)
-    model = build_model(sizes.model, input_size=sizes.agreement_input).train()
+    model = build_model(sizes.model, input_size=sizes.agreement_input).eval()
     images, targets = random_batch(model, 1, sizes.agreement_input, torch.device("cpu"))
     names = [name for name, _ in model.named_parameters()]
     chosen = [names[0], next(n for n in names if n.endswith("A_logs")), "view_transform.bev_embedding.weight",
