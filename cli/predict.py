@@ -7,19 +7,16 @@ from pathlib import Path
 import click
 import cv2
 import numpy as np
-import torch
 
 from cli.errors import OneLineCommand, check_split, user_error
-from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
-from onebev_model.data import ShardDataset, to_network_input
+from onebev_model.inference import load_trained, predict_image, predict_image_file, predict_stored_frame
 from onebev_model.training import pick_device
 from stitcher.equirect import equirect_to_panorama
 from stitcher.errors import DataError, OneBevError
 from stitcher.preview import prediction_figure
-from stitcher.shards import read_manifest
 
 
-def _load_equirect(path: Path, yaw_deg: float) -> tuple[np.ndarray, None, str, None]:
+def _load_equirect(path: Path, yaw_deg: float) -> tuple[np.ndarray, str]:
     """A 2:1 equirectangular photo as a panorama of our frame (``stitcher.equirect``), with a title."""
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
@@ -28,24 +25,7 @@ def _load_equirect(path: Path, yaw_deg: float) -> tuple[np.ndarray, None, str, N
         pano = equirect_to_panorama(image, yaw_deg)
     except OneBevError as error:
         raise DataError(f"--equirect: {path}: {error}") from None
-    return pano, None, f"{path.name} (equirectangular, yaw {yaw_deg:g} deg)", None
-
-
-def _load_frame(pano: Path | None, data: Path | None, split: str, index: int | None,
-                input_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray | None, str, list[float] | None]:
-    """(panorama BGR, ground truth or None, a title, BEV range in metres or None) of the chosen input."""
-    if pano is not None:
-        image = cv2.imread(str(pano), cv2.IMREAD_COLOR)
-        if image is None:
-            raise DataError(f"--pano: {pano} is not a readable image")
-        return image, None, pano.name, None
-    if data is None or index is None:
-        raise OneBevError("give --pano FILE, or --data OUT with --index I (and --split S)")
-    dataset = ShardDataset.from_manifest(data, split, input_size)
-    if not 0 <= index < len(dataset):
-        raise OneBevError(f"--index {index}: outside 0..{len(dataset) - 1} of split {split!r} in {data}")
-    image, truth = dataset.frame(index)
-    return image, truth, f"{split} frame {index}", read_manifest(data)["bev"]["range_m"]
+    return pano, f"{path.name} (equirectangular, yaw {yaw_deg:g} deg)"
 
 
 @click.command(cls=OneLineCommand)
@@ -72,24 +52,20 @@ def main(checkpoint: Path, pano: Path | None, equirect: Path | None, yaw_deg: fl
     try:
         if sum(given is not None for given in (pano, equirect, data)) != 1:
             raise OneBevError("give exactly one of --pano FILE, --equirect FILE or --data OUT --index I")
+        if data is not None and index is None:
+            raise OneBevError("give --pano FILE, or --data OUT with --index I (and --split S)")
         if data is not None:
             check_split(data, split)
-        saved = load_checkpoint(checkpoint)
-        input_size = checkpoint_config(saved).model.input_size
+        trained = load_trained(checkpoint, pick_device(device))
         if equirect is not None:
-            image, truth, title, range_m = _load_equirect(equirect, yaw_deg)
+            prediction = predict_image(trained, *_load_equirect(equirect, yaw_deg))
+        elif pano is not None:
+            prediction = predict_image_file(trained, pano)
         else:
-            image, truth, title, range_m = _load_frame(pano, data, split, index, input_size)
-        torch_device = pick_device(device)
-        model = rebuild_model(saved).to(torch_device)
-        rgb = to_network_input(image, input_size)
-        batch = torch.from_numpy(rgb).permute(2, 0, 1)[None].float().to(torch_device)
-        with torch.no_grad():
-            probs = torch.sigmoid(model(batch).float())[0].cpu().numpy()
-        if truth is not None and truth.shape != probs.shape:
-            raise DataError(f"--data: labels of shape {truth.shape} do not match the predicted {probs.shape}")
-        prediction_figure(image, probs >= threshold, truth, saved["dataset"], saved["classes"], out_path,
-                          title=f"{checkpoint.name}: {title}", range_m=range_m)
+            prediction = predict_stored_frame(trained, data, split, index)
+        prediction_figure(prediction.image, prediction.probabilities >= threshold, prediction.truth, trained.dataset,
+                          list(trained.classes), out_path, title=f"{checkpoint.name}: {prediction.title}",
+                          range_m=prediction.range_m)
     except OneBevError as error:
         raise user_error(error) from None
     click.echo(f"wrote {out_path}")
