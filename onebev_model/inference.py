@@ -36,8 +36,9 @@ class TrainedModel:
     model: OneBEV
     classes: tuple[str, ...]
     dataset: str
-    label_prior: torch.Tensor
-    """Each class's mean training mask (C, X, Y): the prior baseline's constant prediction."""
+    label_prior: torch.Tensor | None
+    """Each class's mean training mask (C, X, Y), the prior baseline's constant prediction; None in a
+    checkpoint not written by training (an imported one)."""
     device: torch.device
 
     def open_split(self, data_dir: str | Path, split: str) -> ShardDataset:
@@ -53,7 +54,7 @@ def load_trained(path: str | Path, device: torch.device) -> TrainedModel:
     """Read a checkpoint written by training (version 0.1 included) and rebuild its network on ``device``."""
     saved = load_checkpoint(path)
     return TrainedModel(Path(path), checkpoint_config(saved), rebuild_model(saved).to(device), tuple(saved["classes"]),
-                        saved["dataset"], saved["label_prior"], device)
+                        saved["dataset"], saved.get("label_prior"), device)
 
 
 @torch.no_grad()
@@ -141,6 +142,8 @@ def evaluate_split(trained: TrainedModel, data_dir: str | Path, split: str, *, b
                    reporter: Reporter | None = None) -> EvalReport:
     """Score the checkpoint on a split; batch size and workers default to the run's evaluation settings."""
     cfg = trained.config
+    if baseline and trained.label_prior is None:
+        raise OneBevError(f"--baseline: {trained.path} holds no label prior (it was not written by training)")
     dataset = trained.open_split(data_dir, split)
     scores, prior = evaluate(trained.model, dataset, batch_size=batch_size or cfg.eval_batch_size,
                              num_workers=cfg.num_workers if num_workers is None else num_workers,

@@ -25,14 +25,16 @@ def toy(tmp_path_factory) -> Path:
     return write_toy_shards(tmp_path_factory.mktemp("toy"), {"train": 2, "val": 3})
 
 
-def write_checkpoint(path: Path, classes: list[str]) -> Path:
-    """A checkpoint in the layout training writes, of an untrained `tiny` network at 32x512."""
+def write_checkpoint(path: Path, classes: list[str], *, prior: bool = True) -> Path:
+    """A checkpoint in the layout training writes (without the label prior, as an imported one), of an
+    untrained `tiny` network at 32x512."""
     cfg = resolve("tiny", {"input_size": "32x512"}).for_classes(len(classes))
     torch.manual_seed(0)
     model = OneBEV(cfg.model)
-    prior = torch.rand(len(classes), *cfg.model.logits_size)
-    torch.save({"model": model.state_dict(), "train_config": cfg.to_dict(), "classes": classes,
-                "dataset": "nuscenes-360", "label_prior": prior}, path)
+    saved = {"model": model.state_dict(), "train_config": cfg.to_dict(), "classes": classes, "dataset": "nuscenes-360"}
+    if prior:
+        saved["label_prior"] = torch.rand(len(classes), *cfg.model.logits_size)
+    torch.save(saved, path)
     return path
 
 
@@ -71,3 +73,10 @@ def test_eval_report_holds_the_prior_only_when_asked(toy, trained):
     assert with_prior.to_dict()["prior"] == with_prior.prior and with_prior.prior != with_prior.scores
     assert with_prior.to_dict()["checkpoint"] == str(trained.path) and with_prior.to_dict()["split"] == "val"
     assert len(with_prior.table().splitlines()) == 4 and len(plain.table().splitlines()) == 3
+
+
+def test_the_baseline_needs_a_label_prior(toy, tmp_path):
+    imported = load_trained(write_checkpoint(tmp_path / "imported.pt", list(NUSCENES_CLASSES), prior=False), CPU)
+    assert imported.label_prior is None and evaluate_split(imported, toy, "val", num_workers=0).prior is None
+    with pytest.raises(OneBevError, match="--baseline"):
+        evaluate_split(imported, toy, "val", baseline=True)
