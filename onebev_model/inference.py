@@ -143,7 +143,8 @@ def evaluate_split(trained: TrainedModel, data_dir: str | Path, split: str, *, b
     """Score the checkpoint on a split; batch size and workers default to the run's evaluation settings."""
     cfg = trained.config
     if baseline and trained.label_prior is None:
-        raise OneBevError(f"--baseline: {trained.path} holds no label prior (it was not written by training)")
+        raise OneBevError(f"--baseline: {trained.path} holds no label prior (it comes from a training run, "
+                          "an imported checkpoint has none)")
     dataset = trained.open_split(data_dir, split)
     scores, prior = evaluate(trained.model, dataset, batch_size=batch_size or cfg.eval_batch_size,
                              num_workers=cfg.num_workers if num_workers is None else num_workers,
