@@ -1,15 +1,23 @@
-"""Whole-build speed of ``stitcher.build`` on synthetic 1600x900 nuScenes frames, against two floors.
+"""Whole-build speed of ``stitcher.build`` on synthetic 1600x900 nuScenes frames, against the independent floor.
 
-Two references, measured here on one thread on the same frames: the library's own stitch (decode six
-camera JPEGs, ``table.stitch``, encode: what a frame costs before labels, shards and process overheads;
-column "x own stitch") and the independent floor of ``benchlib.StitchFloor`` (6x cv2.imdecode, one
-cv2.remap per camera segment with prebuilt maps of the faster OpenCV map type, one cv2.imencode q95:
-what a frame cannot avoid whatever the stitcher; column "x floor"). Per-frame cost is CPU time per frame
-of a one-worker build on one thread (what each worker of a pool pays), so it compares with the floors
-even when other jobs share the machine. "whole" covers the whole build (planning, worker start-up, numba
-cache and map loading, manifest), "steady" the span between the first and the last finished frame, what
-a long build runs at. The lookup-table cache is warmed first: a real build meets a few distinct rigs over
-tens of thousands of frames.
+All in one process, on the same frames (>= 40 real-size frames, 8 with ``--quick``), cv2/numba on one thread:
+
+1. the floor (``benchlib.StitchFloor``: 6x cv2.imdecode + one cv2.remap per camera over its covered
+   columns with the fastest prebuilt maps + one cv2.imencode q95), CPU ms per frame;
+2. one worker's frame, stage by stage as ``stitcher.build`` runs it (read files, decode, remap,
+   blend, border rule, encode, labels, HDF5 append), CPU ms per stage;
+3. whole builds: 1 frame (``--limit 1``), then N frames with 1 worker (in-process) and 2 workers.
+
+Columns: "CPU ms/frame" is this process's CPU time per frame (one thread, so other jobs on the machine
+inflate it less than wall time); "share" divides a stage's CPU ms by the 1-worker build's steady CPU
+ms/frame; "x floor" divides CPU ms/frame by the floor's CPU ms/frame of this run; "x own stitch" by the
+sum of the stitch stages (read files..encode, the library's own stitch); "per-frame overhead" is the steady
+build's CPU ms/frame minus the sum of the stages (progress, queue, Python per frame).
+For builds: "start-up s" is wall time from the call to the first finished frame (the --limit 1 build runs
+first, so it also meets this process's cold caches), "steady frames/s"
+counts frames between the first and the last finished one, "x 1 worker" divides steady frames/s by
+the 1-worker build's. The lookup-table cache is warmed first: a real build meets a few distinct rigs
+over tens of thousands of frames.
 
     .venv/bin/python bench/bench_build.py [--quick]
 """
@@ -25,17 +33,21 @@ from pathlib import Path
 
 import cv2
 import numba
+import numpy as np
 from benchlib import StitchFloor, load_average
 
 from stitcher.build import BuildOptions, prepare_build, run_build
-from stitcher.codec import decode_image, encode_panorama
+from stitcher.codec import decode_image_bytes, encode_panorama
 from stitcher.lut import get_lookup_table
-from stitcher.sources.base import DataSource
+from stitcher.remap import apply_border_rule, blend_rows, remap_segments
+from stitcher.shards import ShardWriter
+from stitcher.sources.base import DataSource, FrameRef
 from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.synth import make_nuscenes
 
-TARGET_FPS = 12.0
-TARGET_RATIO = 1.5
+TARGET_STITCH, TARGET_BUILD, TARGET_SCALING = 1.1, 1.3, 1.8
+SHARD_SIZE = 8
+STAGES = ("read files", "decode", "remap", "blend", "border rule", "encode", "labels", "HDF5 append")
 
 
 @contextmanager
@@ -51,62 +63,58 @@ def one_thread() -> Iterator[None]:
         numba.set_num_threads(threads[1])
 
 
-def stitch_floors(source: DataSource, cache_dir: Path, repeats: int) -> dict[str, float]:
-    """Per frame on one thread: wall and CPU ms of the library's own stitch, CPU ms of the independent floor.
+def all_frames(source: DataSource) -> list[FrameRef]:
+    return [f for split in source.plan(source.default_splits()).values() for f in split]
 
-    The table is built (or loaded) first, so the cache is warm for the builds that follow.
-    """
-    frames = [f for split in source.plan(source.default_splits()).values() for f in split][:repeats]
+
+def frame_stages(source: DataSource, frames: list[FrameRef], cache_dir: Path, shard: Path) -> dict[str, float]:
+    """Mean CPU ms per stage of one worker's frame, the stages of ``_Worker.frame`` and ``shard`` taken apart."""
     table = get_lookup_table(frames[0].rig, "paper", cache_dir=cache_dir)
-    with one_thread():
-        wall, cpu = time.perf_counter(), time.process_time()
+    spent = dict.fromkeys(STAGES, 0.0)
+    with ShardWriter(shard, dataset=source.dataset, split="bench", classes=list(source.classes)) as writer:
         for frame in frames:
-            encode_panorama(table.stitch([decode_image(p) for p in frame.image_paths]), "jpeg", 95)
-        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-        encoded = [[Path(p).read_bytes() for p in frame.image_paths] for frame in frames]
-        floor = StitchFloor(table, encoded[0])
-        floor_cpu = floor.cpu_ms(encoded)
-    return {"own_wall": wall / len(frames) * 1000.0, "own_cpu": cpu / len(frames) * 1000.0, "floor_cpu": floor_cpu,
-            "floor_maps": floor.map_type}
+            clock = [time.process_time()]
+            data = [Path(p).read_bytes() for p in frame.image_paths]
+            clock.append(time.process_time())
+            images = tuple(decode_image_bytes(d, str(p)) for d, p in zip(data, frame.image_paths))
+            clock.append(time.process_time())
+            samples = remap_segments(images, table.segments, table.map1, table.map2)
+            clock.append(time.process_time())
+            pano = np.empty((*table.pano_size, 3), dtype=np.uint8)
+            blend_rows(samples, table.weights, table.segments, pano, 1)
+            clock.append(time.process_time())
+            apply_border_rule(images, pano, table.border_pixels, table.border_starts, table.border_cameras,
+                              table.border_x, table.border_y, table.border_weights, table.boxes)
+            clock.append(time.process_time())
+            encoded = encode_panorama(pano, "jpeg", 95)
+            clock.append(time.process_time())
+            bev = source.labels(frame)
+            clock.append(time.process_time())
+            writer.append(pano=encoded, bev=bev, frame_id=frame.frame_id, scene=frame.scene,
+                          timestamp=frame.timestamp)
+            clock.append(time.process_time())
+            for stage, start, end in zip(STAGES, clock, clock[1:]):
+                spent[stage] += (end - start) * 1e3
+        writer.commit()
+    return {stage: ms / len(frames) for stage, ms in spent.items()}
 
 
-def timed_build(source: DataSource, out: Path, cache_dir: Path, workers: int, shard_size: int = 4) -> dict[str, float]:
-    """One whole build: frames, wall s, frames/s (whole and steady), this process's CPU ms/frame (whole, steady)."""
+def timed_build(source: DataSource, out: Path, cache_dir: Path, workers: int, shard_size: int = 4,
+                limit: int | None = None) -> dict[str, float]:
+    """One whole build: frames, wall s, start-up s (to the first frame), frames/s whole and steady,
+    this process's CPU ms/frame (whole, steady)."""
     stamps: list[tuple[float, float]] = []
     wall, cpu = time.perf_counter(), time.process_time()
-    options = BuildOptions(workers=workers, shard_size=shard_size, cache_dir=cache_dir)
+    options = BuildOptions(workers=workers, shard_size=shard_size, cache_dir=cache_dir, limit=limit)
     summary = run_build(prepare_build(source, out, options=options),
                         progress=lambda built, skipped: stamps.append((time.perf_counter(), time.process_time())))
-    wall, cpu, frames = time.perf_counter() - wall, time.process_time() - cpu, summary.built_frames
+    end, cpu_end, frames = time.perf_counter(), time.process_time(), summary.built_frames
     (wall_first, cpu_first), (wall_last, cpu_last) = stamps[0], stamps[-1]
-    return {"frames": frames, "wall": wall, "fps": frames / wall, "steady_fps": (frames - 1) / (wall_last - wall_first),
-            "cpu_ms": cpu / frames * 1000.0, "steady_cpu_ms": (cpu_last - cpu_first) / (frames - 1) * 1000.0}
-
-
-BUILD_HEADER = ("run (cv2/numba on 1 thread)", "frames", "wall s", "frames/s whole", "frames/s steady",
-                "CPU ms/frame whole", "CPU ms/frame steady", "x own stitch", "x floor")
-
-
-def build_rows(source: DataSource, tmp: Path) -> list[tuple[str, ...]]:
-    """Both floors, a one-worker and a two-worker build of ``source``, as rows under BUILD_HEADER.
-
-    "x own stitch" and "x floor" divide the steady CPU ms per frame by the own stitch's and the floor's.
-    """
-    cache = tmp / "lut-cache"
-    ref = stitch_floors(source, cache, repeats=8)
-    own, floor = ref["own_cpu"], ref["floor_cpu"]
-    rows = [("own stitch (decode, table.stitch, encode)", "-", "-", "-", f"{1000.0 / ref['own_wall']:.1f}", "-",
-             f"{own:.0f}", "1.00", f"{own / floor:.2f}"),
-            (f"floor (cv2 only, maps {ref['floor_maps']})", "-", "-", "-", "-", "-", f"{floor:.0f}", "-", "1.00")]
-    with one_thread():
-        single = timed_build(source, tmp / "out-1", cache, workers=1)
-    pool = timed_build(source, tmp / "out-2", cache, workers=2)
-    rows.append(("build, 1 worker", str(single["frames"]), f"{single['wall']:.2f}", f"{single['fps']:.1f}",
-                 f"{single['steady_fps']:.1f}", f"{single['cpu_ms']:.0f}", f"{single['steady_cpu_ms']:.0f}",
-                 f"{single['steady_cpu_ms'] / own:.2f}", f"{single['steady_cpu_ms'] / floor:.2f}"))
-    rows.append(("build, 2 workers", str(pool["frames"]), f"{pool['wall']:.2f}", f"{pool['fps']:.1f}",
-                 f"{pool['steady_fps']:.1f}", "-", "-", "-", "-"))
-    return rows
+    steady = frames > 1 and wall_last > wall_first
+    return {"frames": frames, "wall": end - wall, "startup": wall_first - wall, "fps": frames / (end - wall),
+            "steady_fps": (frames - 1) / (wall_last - wall_first) if steady else float("nan"),
+            "cpu_ms": (cpu_end - cpu) / frames * 1000.0,
+            "steady_cpu_ms": (cpu_last - cpu_first) / (frames - 1) * 1000.0 if steady else float("nan")}
 
 
 def print_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
@@ -116,18 +124,55 @@ def print_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
         print("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths))))
 
 
+def run(source: DataSource, tmp: Path) -> None:
+    """Floor, stage breakdown and builds of ``source``, printed as two tables."""
+    cache, frames = tmp / "lut-cache", all_frames(source)
+    table = get_lookup_table(frames[0].rig, "paper", cache_dir=cache)
+    jpegs = [[Path(p).read_bytes() for p in f.image_paths] for f in frames]
+    with one_thread():
+        floor = StitchFloor(table, jpegs[0])
+        floor_ms = floor.cpu_ms(jpegs)
+        frame_stages(source, frames[:1], cache, tmp / "warm-up.h5")  # numba's cached kernels load on first use
+        stages = frame_stages(source, frames, cache, tmp / "stages.h5")
+        first = timed_build(source, tmp / "out-first", cache, workers=1, shard_size=SHARD_SIZE, limit=1)
+        single = timed_build(source, tmp / "out-1", cache, workers=1, shard_size=SHARD_SIZE)
+    pool = timed_build(source, tmp / "out-2", cache, workers=2, shard_size=SHARD_SIZE)
+    build_ms = single["steady_cpu_ms"]
+    stitch_ms = sum(stages[s] for s in ("read files", "decode", "remap", "blend", "border rule", "encode"))
+    overhead = build_ms - sum(stages.values())
+    rows = [(stage, f"{ms:.1f}", f"{ms / build_ms:.1%}", "-", "-") for stage, ms in [*stages.items(),
+                                                                                 ("per-frame overhead", overhead)]]
+    rows += [("own stitch (read..encode)", f"{stitch_ms:.1f}", f"{stitch_ms / build_ms:.1%}",
+              f"{stitch_ms / floor_ms:.2f}", "1.00"),
+             ("build, 1 worker, steady", f"{build_ms:.1f}", "100.0%", f"{build_ms / floor_ms:.2f}",
+              f"{build_ms / stitch_ms:.2f}"),
+             (f"floor ({floor.map_type} maps)", f"{floor_ms:.1f}", f"{floor_ms / build_ms:.1%}", "1.00", "-")]
+    print(f"{len(frames)} frames, 6 x 1600x900 JPEG -> 600x9600 q95, cv2/numba on 1 thread")
+    print_table(("stage of one worker's frame", "CPU ms/frame", "share", "x floor", "x own stitch"), rows)
+    print()
+    build_rows = []
+    for name, result in (("--limit 1 (1 frame a split), 1 worker", first), ("N frames, 1 worker", single),
+                         ("N frames, 2 workers", pool)):
+        build_rows.append((name, str(result["frames"]), f"{result['wall']:.2f}", f"{result['startup']:.2f}",
+                           f"{result['fps']:.2f}", f"{result['steady_fps']:.2f}",
+                           f"{result['steady_fps'] / single['steady_fps']:.2f}"))
+    print_table(("build", "frames", "wall s", "start-up s", "frames/s whole", "steady frames/s", "x 1 worker"),
+                build_rows)
+    print(f"targets: stitch <= {TARGET_STITCH}x floor (here {stitch_ms / floor_ms:.2f}), build <= {TARGET_BUILD}x "
+          f"floor on 1 worker (here {build_ms / floor_ms:.2f}), 2 workers >= {TARGET_SCALING}x 1 worker "
+          f"(here {pool['steady_fps'] / single['steady_fps']:.2f})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="2 scenes x 4 frames instead of 3 x 8")
+    parser.add_argument("--quick", action="store_true", help="2 scenes x 4 frames instead of 5 x 8")
     args = parser.parse_args()
-    scenes, per_scene = (2, 4) if args.quick else (3, 8)
     print(load_average("start"))
+    scenes, per_scene = (2, 4) if args.quick else (5, 8)
     with tempfile.TemporaryDirectory(prefix="bench-build-") as tmp:
         root = Path(tmp) / "root"
         make_nuscenes(root, version="v1.0-mini", scenes=scenes, frames_per_scene=per_scene, image_size=(1600, 900))
-        rows = build_rows(NuScenesSource(root, "v1.0-mini"), Path(tmp))
-    print_table(BUILD_HEADER, rows)
-    print(f"targets: >= {TARGET_FPS:.0f} frames/s with 2 workers, per-frame cost <= {TARGET_RATIO}x the own stitch")
+        run(NuScenesSource(root, "v1.0-mini"), Path(tmp))
     print(load_average("end"))
 
 
