@@ -38,6 +38,7 @@ from benchlib import StitchFloor, load_average
 
 from stitcher.build import BuildOptions, prepare_build, run_build
 from stitcher.codec import decode_image_bytes, encode_panorama
+from stitcher.geometry import PaperGeometry
 from stitcher.lut import get_lookup_table
 from stitcher.remap import apply_border_rule, blend_rows, remap_segments
 from stitcher.shards import ShardWriter
@@ -69,7 +70,7 @@ def all_frames(source: DataSource) -> list[FrameRef]:
 
 def frame_stages(source: DataSource, frames: list[FrameRef], cache_dir: Path, shard: Path) -> dict[str, float]:
     """Mean CPU ms per stage of one worker's frame, the stages of ``_Worker.frame`` and ``shard`` taken apart."""
-    table = get_lookup_table(frames[0].rig, "paper", cache_dir=cache_dir)
+    table = get_lookup_table(frames[0].rig, PaperGeometry(), cache_dir=cache_dir)
     spent = dict.fromkeys(STAGES, 0.0)
     with ShardWriter(shard, dataset=source.dataset, split="bench", classes=list(source.classes)) as writer:
         for frame in frames:
@@ -127,7 +128,7 @@ def print_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
 def run(source: DataSource, tmp: Path) -> None:
     """Floor, stage breakdown and builds of ``source``, printed as two tables."""
     cache, frames = tmp / "lut-cache", all_frames(source)
-    table = get_lookup_table(frames[0].rig, "paper", cache_dir=cache)
+    table = get_lookup_table(frames[0].rig, PaperGeometry(), cache_dir=cache)
     jpegs = [[Path(p).read_bytes() for p in f.image_paths] for f in frames]
     with one_thread():
         floor = StitchFloor(table, jpegs[0])

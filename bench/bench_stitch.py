@@ -31,8 +31,11 @@ from benchlib import StitchFloor, load_average, load_scene_0061, timed
 
 from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.codec import decode_image_bytes, encode_panorama
-from stitcher.geometry_calibrated import DEFAULT_SPHERE_RADIUS_M
-from stitcher.lut import KERNELS, METHODS, LookupTable, build_lookup_table, get_lookup_table, load_table, save_table
+from stitcher.geometry import CalibratedGeometry, Geometry, PaperGeometry
+from stitcher.lut import KERNELS, LookupTable, build_lookup_table, get_lookup_table, load_table, save_table
+
+GEOMETRIES = (PaperGeometry(), CalibratedGeometry())  # the default of each, as onebev-build uses them
+
 
 def peak_rss_mb() -> float:
     """This process's peak resident set (VmHWM; ru_maxrss would include a forking parent's)."""
@@ -61,12 +64,12 @@ def _worker(args) -> tuple[float, float, float]:
     Whole: from the worker's start (imports done) through table load and a cold first frame; steady: the
     frames after that first one.
     """
-    method, cache_dir, frames = args
+    geometry, cache_dir, frames = args
     start = time.perf_counter()
     cv2.setNumThreads(1)
     numba.set_num_threads(1)
     rig, jpegs = load_scene_0061()
-    table = get_lookup_table(rig, method, cache_dir=cache_dir)
+    table = get_lookup_table(rig, geometry, cache_dir=cache_dir)
     our_frame(jpegs, table, "cv2")
     steady = time.perf_counter()
     for _ in range(frames - 1):
@@ -75,11 +78,11 @@ def _worker(args) -> tuple[float, float, float]:
     return frames / (end - start), (frames - 1) / (end - steady), peak_rss_mb()
 
 
-def throughput(method: str, cache_dir: str, processes: int, frames: int) -> tuple[float, float, float]:
+def throughput(geometry: Geometry, cache_dir: str, processes: int, frames: int) -> tuple[float, float, float]:
     """(total frames/s whole, total frames/s steady, largest peak RSS MB) of ``processes`` processes at once."""
     context = multiprocessing.get_context("spawn")
     with context.Pool(processes) as pool:
-        results = pool.map(_worker, [(method, cache_dir, frames)] * processes)
+        results = pool.map(_worker, [(geometry, cache_dir, frames)] * processes)
     return sum(r[0] for r in results), sum(r[1] for r in results), max(r[2] for r in results)
 
 
@@ -103,15 +106,16 @@ def quality_rows() -> list[str]:
     from stitcher.synth import make_nuscenes
     from stitcher.synth.rig import nuscenes_rig
 
-    variants = [("paper", math.inf), ("calibrated", DEFAULT_SPHERE_RADIUS_M), ("calibrated", math.inf)]
-    rows = [f"{'PSNR dB vs ideal':<28}" + "".join(f"{m[:5]} r={r:g}".rjust(18) for m, r in variants)]
+    variants = [PaperGeometry(), CalibratedGeometry(), CalibratedGeometry(math.inf)]
+    rows = [f"{'PSNR dB vs ideal':<28}" + "".join(f"{g.name[:5]} r={g.sphere_radius_m or math.inf:g}".rjust(18)
+                                                  for g in variants)]
     size = (400, 225)
     with tempfile.TemporaryDirectory() as out:
         info = make_nuscenes(Path(out) / "root", seed=1, scenes=1, frames_per_scene=2, image_size=size,
                              gt_pano_dir=Path(out) / "gt", synchronous=True)
         records = json.loads((Path(out) / "root" / info["version"] / "sample_data.json").read_text())
         rig = nuscenes_rig(size)
-        tables = [build_lookup_table(rig, m, sphere_radius_m=r) for m, r in variants]
+        tables = [build_lookup_table(rig, geometry) for geometry in variants]
         for ideal_path in sorted((Path(out) / "gt").glob("*.png")):
             files = {r["filename"].split("/")[1]: r["filename"] for r in records
                      if r["sample_token"] == ideal_path.stem and r["filename"].startswith("samples/CAM_")}
@@ -122,7 +126,7 @@ def quality_rows() -> list[str]:
     rig = nuscenes_rig()
     images = [checkerboard_sky(pixel_rays(cam)) for cam in rig]
     ideal = checkerboard_sky(ray_directions() @ panorama_to_ego(front_yaw(rig)).T)
-    tables = [build_lookup_table(rig, m, sphere_radius_m=r) for m, r in variants]
+    tables = [build_lookup_table(rig, geometry) for geometry in variants]
     rows.append(f"{'sky at infinity 1600x900':<28}" + "".join(f"{psnr(t.stitch(images), ideal):18.2f}" for t in tables))
     return rows
 
@@ -142,13 +146,14 @@ def main() -> None:
     header = (f"{'method':<11}{'kernel':<7}{'decode':>8}{'stitch':>8}{'encode':>8}{'total':>8}{'whole':>8}"
               f"{'floor':>8}{'x floor':>8}")
     rows, builds = [header], []
-    for method in METHODS:
-        build_lookup_table(rig, method, pano_size=(60, 960))  # compile the numba kernels outside the timing
-        table, build_ms = timed(build_lookup_table, rig, method)
+    for geometry in GEOMETRIES:
+        method = geometry.name
+        build_lookup_table(rig, geometry, pano_size=(60, 960))  # compile the numba kernels outside the timing
+        table, build_ms = timed(build_lookup_table, rig, geometry)
         path = Path(cache_dir) / "t.npz"
         save_table(table, path)
         _, load_ms = timed(load_table, path)
-        get_lookup_table(rig, method, cache_dir=cache_dir)  # fills the cache for the throughput runs
+        get_lookup_table(rig, geometry, cache_dir=cache_dir)  # fills the cache for the throughput runs
         builds.append(f"{method:<11}build {build_ms / 1e3:5.2f} s   cache load {load_ms:6.1f} ms   "
                       f"samples {table.samples / 1e6:.2f} M   border pixels {len(table.border_pixels)}")
         floor = StitchFloor(table, jpegs)
@@ -169,10 +174,10 @@ def main() -> None:
     print("x floor: steady total / the floor's total, measured interleaved in this process")
     print("\n".join(builds))
     print(f"peak RSS of this process (both tables built, kept and reloaded): {peak_rss_mb():.0f} MB")
-    for method in METHODS:
-        one, one_steady, _ = throughput(method, cache_dir, 1, frames)
-        two, two_steady, rss = throughput(method, cache_dir, 2, frames)
-        print(f"{method:<11}throughput frames/s whole / steady: 1 process {one:5.2f} / {one_steady:5.2f}, "
+    for geometry in GEOMETRIES:
+        one, one_steady, _ = throughput(geometry, cache_dir, 1, frames)
+        two, two_steady, rss = throughput(geometry, cache_dir, 2, frames)
+        print(f"{geometry.name:<11}throughput frames/s whole / steady: 1 process {one:5.2f} / {one_steady:5.2f}, "
               f"2 processes {two:5.2f} / {two_steady:5.2f} ({two_steady / one_steady:.2f}x steady), "
               f"worker peak RSS {rss:.0f} MB")
     if not args.no_quality:

@@ -13,9 +13,10 @@ import click
 from tqdm import tqdm
 
 from cli.errors import BadFlag, OneLineGroup, user_error
-from stitcher.build import (CODECS, GEOMETRIES, BuildOptions, BuildSummary, Part, PreparedBuild,
-                            prepare_build, run_build, write_manifest_only)
+from stitcher.build import (CODECS, BuildOptions, BuildSummary, Part, PreparedBuild, prepare_build, run_build,
+                            write_manifest_only)
 from stitcher.errors import OneBevError
+from stitcher.geometry import DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, Geometry, resolve
 from stitcher.sources.base import DataSource
 
 
@@ -37,8 +38,13 @@ def build_options(command: Callable) -> Callable:
                      help="Worker processes [default: the cores this process may use]."),
         click.option("--shard-size", type=click.IntRange(min=1), default=256, show_default=True,
                      help="Frames per shard (the work unit of workers and --part)."),
-        click.option("--geometry", type=click.Choice(GEOMETRIES), default="paper", show_default=True,
+        click.option("--geometry", type=click.Choice(GEOMETRY_NAMES), default="paper", show_default=True,
                      help="paper: the authors' stitching model; calibrated: full intrinsics + feathered blend."),
+        click.option("--sphere-radius", default=None, metavar="METRES",
+                     help="--geometry calibrated only (refused with paper, which has no sphere): radius of the "
+                          "sphere the panorama is projected from, a positive number of metres or inf (no "
+                          "parallax: seamless for far scenes) "
+                          f"[default: {DEFAULT_SPHERE_RADIUS_M:g}]."),
         click.option("--codec", type=click.Choice(CODECS), default="jpeg", show_default=True,
                      help="Panorama encoding."),
         click.option("--quality", type=click.IntRange(1, 100), default=95, show_default=True,
@@ -86,7 +92,7 @@ def nuscenes(root: Path, version: str, drivable_area: str, class_set: str, min_v
     if min_visibility is not None and class_set == "map":
         raise BadFlag(f"--min-visibility {min_visibility}: needs --classes map+objects")
 
-    def source() -> DataSource:
+    def source(_: Geometry) -> DataSource:  # nuScenes rigs are true camera poses: every geometry fits
         from stitcher.sources.nuscenes import NuScenesSource  # imports the devkit (~1.5 s)
         from stitcher.sources.nuscenes_objects import ObjectLabels
 
@@ -107,24 +113,29 @@ def deepaccident(root: Path, **common) -> None:
     The rig follows --geometry: paper feeds the stitcher lidar_to_Camera_* as the authors do,
     calibrated uses true camera->ego poses decomposed from the calib files.
     """
-    def source() -> DataSource:
+    def source(geometry: Geometry) -> DataSource:
         from stitcher.sources.deepaccident import DeepAccidentSource
 
-        return DeepAccidentSource(root, rig=common["geometry"])
+        return DeepAccidentSource(root, geometry=geometry)
 
     _build(source, **common)
 
 
-def _build(make_source: Callable[[], DataSource], *, out: Path, splits: str | None, workers: int | None,
-           shard_size: int, geometry: str, codec: str, quality: int, limit: int | None, skip_bad: bool,
-           part: Part, cache_dir: Path | None, manifest_only: bool) -> None:
-    """Plan, build this part and print the summary; every OneBevError becomes a one-line error."""
+def _build(make_source: Callable[[Geometry], DataSource], *, out: Path, splits: str | None, workers: int | None,
+           shard_size: int, geometry: str, codec: str, quality: int, limit: int | None, skip_bad: bool, part: Part,
+           cache_dir: Path | None, manifest_only: bool, sphere_radius: str | None = None) -> None:
+    """Plan, build this part and print the summary; every OneBevError becomes a one-line error.
+
+    ``geometry`` and ``sphere_radius`` are the flags' text, resolved here into the one geometry object
+    that ``make_source`` and the build options receive.
+    """
     try:
-        options = BuildOptions(geometry=geometry, codec=codec, quality=quality, shard_size=shard_size,
+        chosen_geometry = resolve(geometry, sphere_radius)  # a refused value is "--flag VALUE: why", exit 2
+        options = BuildOptions(geometry=chosen_geometry, codec=codec, quality=quality, shard_size=shard_size,
                                limit=limit, skip_bad=skip_bad, part=part, cache_dir=cache_dir,
                                **({"workers": workers} if workers else {}))
         chosen = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
-        prepared = prepare_build(make_source(), out, options=options, splits=chosen)
+        prepared = prepare_build(make_source(chosen_geometry), out, options=options, splits=chosen)
         if manifest_only:
             write_manifest_only(prepared)
             click.echo(f"wrote {prepared.out_dir / 'manifest.json'}")

@@ -12,6 +12,7 @@ from cli.build import _build
 from stitcher.build import Part
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
 from stitcher.errors import OneBevError
+from stitcher.geometry import Geometry
 from stitcher.sources.release import LAYOUTS
 
 # The authors' stitcher is the paper geometry, written by cv2.imwrite at its default JPEG quality.
@@ -40,7 +41,7 @@ def main() -> None:
 def dataset(root: Path, out: Path, dataset: str | None, splits: str | None, workers: int | None, shard_size: int,
             limit: int | None, skip_bad: bool) -> None:
     """A release folder -> shards, panorama bytes copied unchanged (resumable like onebev-build)."""
-    def source():
+    def source(_: Geometry):  # the panoramas are already stitched: no rig, no table
         from stitcher.sources.release import ReleaseSource
 
         return ReleaseSource(root, dataset)

@@ -42,7 +42,7 @@ import numpy as np
 from stitcher.camera import Rig
 from stitcher.codec import CODECS, decode_image, encode_panorama
 from stitcher.errors import DataError, OneBevError
-from stitcher.lut import METHODS as GEOMETRIES
+from stitcher.geometry import Geometry, PaperGeometry
 from stitcher.lut import get_lookup_table
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
 from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
@@ -89,7 +89,7 @@ class Part:
 class BuildOptions:
     """Every user choice of a build. Only :meth:`content` (what ends up in the shards) is fingerprinted."""
 
-    geometry: str = "paper"
+    geometry: Geometry = PaperGeometry()
     codec: str = "jpeg"
     quality: int = 95
     shard_size: int = 256
@@ -100,8 +100,9 @@ class BuildOptions:
     cache_dir: Path | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.geometry, Geometry):
+            raise TypeError(f"geometry must be a stitcher.geometry.Geometry (see resolve), got {self.geometry!r}")
         problems = {
-            "--geometry": self.geometry not in GEOMETRIES and f"choose from {', '.join(GEOMETRIES)}",
             "--codec": self.codec not in CODECS and f"choose from {', '.join(CODECS)}",
             "--quality": not 1 <= self.quality <= 100 and "must be in 1..100",
             "--shard-size": self.shard_size < 1 and "must be at least 1",
@@ -114,7 +115,7 @@ class BuildOptions:
 
     def content(self) -> dict[str, Any]:
         """The options that change shard contents (part, workers, skip_bad and caching do not)."""
-        return {"geometry": self.geometry, "codec": self.codec, "quality": self.quality,
+        return {**self.geometry.content(), "codec": self.codec, "quality": self.quality,
                 "shard_size": self.shard_size, "limit": self.limit}
 
 
@@ -493,7 +494,7 @@ def _manifest(prepared: PreparedBuild, receipts: dict[int, Receipt]) -> dict[str
     return make_manifest(
         dataset=source.dataset, classes=list(source.classes),
         panorama={"height": PANO_HEIGHT, "width": PANO_WIDTH, "codec": options.codec,
-                  "quality": options.quality, "geometry": options.geometry},
+                  "quality": options.quality, **options.geometry.manifest_entry()},
         bev={"size": list(grid.size), "resolution_m": grid.resolution_m, "range_m": list(grid.range_m)},
         splits=splits,
         skipped=[item for s in prepared.shards for item in receipts[s.ordinal].skipped],

@@ -137,9 +137,16 @@ class Camera:
 
 @dataclass(frozen=True, eq=False)
 class Rig:
-    """Six cameras in C1..C6 order (BACK, BACK_LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT, BACK_RIGHT)."""
+    """Six cameras in C1..C6 order (BACK, BACK_LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT, BACK_RIGHT).
+
+    ``convention`` names the geometry convention the rig was built for when its source builds a
+    different rig per geometry (DeepAccident: ``paper`` or ``calibrated``, the geometry's
+    ``rig_convention``); None (true camera->ego poses, e.g. nuScenes) fits every geometry. A geometry
+    refuses a rig of another convention. It is not part of :meth:`fingerprint`.
+    """
 
     cameras: tuple[Camera, ...]
+    convention: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))

@@ -55,10 +55,9 @@ def projection(rig: Rig, index: int, sphere_radius_m: float) -> tuple[np.ndarray
     """(matrix, offset) with h = matrix @ d + offset ~ homogeneous pixel of camera ``index``.
 
     d is a unit panorama-frame ray; h is K R^T (O + rho d_ego - t) divided by rho (positive, so the
-    pixel and the in-front test h2 > 0 are unchanged); rho = inf leaves the pure rotation.
+    pixel and the in-front test h2 > 0 are unchanged); rho = inf leaves the pure rotation. rho > 0 is
+    checked where the choice is made (``stitcher.geometry.CalibratedGeometry``).
     """
-    if not sphere_radius_m > 0:
-        raise ValueError(f"sphere radius must be positive or inf, got {sphere_radius_m}")
     cam = rig[index]
     to_camera = cam.intrinsics @ cam.rotation.T
     matrix = to_camera @ panorama_to_ego(front_yaw(rig))

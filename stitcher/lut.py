@@ -7,14 +7,13 @@ result depends on the image content (the paper geometry's border rule) are liste
 float sampling positions and recomputed exactly after the fast pass.
 
 Tables are cached in memory (a few, least recently used) and on disk as ``.npz`` files keyed by
-the rig fingerprint, geometry, panorama size and sphere radius, written to a temporary name and
+the rig fingerprint, the geometry with its parameters and the panorama size, written to a temporary name and
 renamed so that processes racing on the same table never see a partial file.
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import threading
 import zipfile
@@ -27,16 +26,15 @@ import cv2
 import numba
 import numpy as np
 
-from stitcher import geometry_calibrated, geometry_paper
 from stitcher.camera import Rig
 from stitcher.errors import CalibrationError, DataError
+from stitcher.geometry import Geometry
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, CameraSampling
 from stitcher.remap import (
     BILINEAR, SUBPIXEL, WEIGHT_ONE, apply_border_rule, blend_rows, gather_blend_rows,
     remap_segments,
 )
 
-METHODS = ("paper", "calibrated")
 KERNELS = ("cv2", "numba")
 TABLE_FORMAT = 1  # bump when the stored arrays or their meaning change: old cache files are ignored
 COARSE_STEP = 8  # columns between the samples that locate each camera's footprint
@@ -129,14 +127,6 @@ class LookupTable:
 
 # ---- building -------------------------------------------------------------------------------------
 
-def _sampling(rig: Rig, method: str, index: int, pano_size: tuple[int, int], sphere_radius_m: float,
-              columns: np.ndarray) -> CameraSampling:
-    """The geometry's :class:`CameraSampling` of one camera over the given panorama columns."""
-    if method == "paper":
-        return geometry_paper.camera_sampling(rig, index, pano_size, columns)
-    return geometry_calibrated.camera_sampling(rig, index, pano_size, sphere_radius_m, columns)
-
-
 NO_SAMPLE, SURE, BORDER = 0, 1, 2
 
 
@@ -185,8 +175,8 @@ def _runs(mask: np.ndarray) -> list[slice]:
     return [slice(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
 
 
-def _column_runs(rig: Rig, method: str, index: int, pano_size: tuple[int, int],
-                 sphere_radius_m: float) -> tuple[list[slice], tuple[int, int, int, int]]:
+def _column_runs(rig: Rig, geometry: Geometry, index: int,
+                 pano_size: tuple[int, int]) -> tuple[list[slice], tuple[int, int, int, int]]:
     """Runs of panorama columns camera ``index`` may cover, from every ``COARSE_STEP``-th column,
     and the camera's border-rule box.
 
@@ -196,7 +186,7 @@ def _column_runs(rig: Rig, method: str, index: int, pano_size: tuple[int, int],
     """
     width = pano_size[1]
     coarse = np.arange(0, width, COARSE_STEP)
-    sampling = _sampling(rig, method, index, pano_size, sphere_radius_m, coarse)
+    sampling = geometry.sampling(rig, index, pano_size, coarse)
     kind = classify_samples(sampling.x, sampling.y, sampling.weight, np.array(sampling.box, dtype=np.float64))
     hit = np.zeros(width, dtype=bool)
     hit[coarse[(kind != NO_SAMPLE).any(axis=0)]] = True
@@ -275,20 +265,24 @@ def _border_entries(windows: list[_Window], border: np.ndarray) -> dict[str, np.
     }
 
 
-def build_lookup_table(rig: Rig, method: str = "paper", *, pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH),
-                       sphere_radius_m: float = geometry_calibrated.DEFAULT_SPHERE_RADIUS_M) -> LookupTable:
-    """Compute a table from the geometry (no caching; see :func:`get_lookup_table`)."""
-    if method not in METHODS:
-        raise ValueError(f"unknown stitching geometry {method!r} (choose from {', '.join(METHODS)})")
+def build_lookup_table(rig: Rig, geometry: Geometry, *,
+                       pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH)) -> LookupTable:
+    """Compute the table of ``rig`` for ``geometry`` (no caching; see :func:`get_lookup_table`).
+
+    Raises:
+        CalibrationError: when the rig was built for another geometry's convention, or no camera
+            sees the panorama.
+    """
+    _check(rig, geometry)
     pano_size = (int(pano_size[0]), int(pano_size[1]))
     windows: list[_Window] = []
     border = np.zeros(pano_size, dtype=bool)
     boxes = []
     for index in range(len(rig)):
-        runs, box = _column_runs(rig, method, index, pano_size, sphere_radius_m)
+        runs, box = _column_runs(rig, geometry, index, pano_size)
         boxes.append(box)
         for cols in runs:
-            sampling = _sampling(rig, method, index, pano_size, sphere_radius_m, np.arange(cols.start, cols.stop))
+            sampling = geometry.sampling(rig, index, pano_size, np.arange(cols.start, cols.stop))
             cam_windows, cam_border = _windows(index, sampling, cols.start)
             windows += cam_windows
             border[:, cols] |= cam_border
@@ -348,10 +342,15 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "onebev" / "tables"
 
 
+def _check(rig: Rig, geometry: Geometry) -> None:
+    if not isinstance(geometry, Geometry):
+        raise TypeError(f"expected a stitcher.geometry.Geometry, got {geometry!r} (see stitcher.geometry.resolve)")
+    geometry.check_rig(rig)
+
+
 def _cache_name(key: tuple) -> str:
-    fingerprint, method, (height, width), radius = key
-    radius_tag = "" if method == "paper" else ("-inf" if math.isinf(radius) else f"-r{radius:g}m")
-    return f"{method}-{fingerprint}-{height}x{width}{radius_tag}-v{TABLE_FORMAT}.npz"
+    fingerprint, geometry, (height, width) = key
+    return f"{geometry.name}-{fingerprint}-{height}x{width}{geometry.cache_tag}-v{TABLE_FORMAT}.npz"
 
 
 def save_table(table: LookupTable, path: Path) -> None:
@@ -383,20 +382,17 @@ def load_table(path: Path) -> LookupTable | None:
 
 
 def get_lookup_table(
-    rig: Rig, method: str = "paper", *, pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH),
-    sphere_radius_m: float = geometry_calibrated.DEFAULT_SPHERE_RADIUS_M,
+    rig: Rig, geometry: Geometry, *, pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH),
     cache_dir: str | os.PathLike | None = None,
 ) -> LookupTable:
-    """The table of ``rig`` for ``method`` ("paper" or "calibrated"), from memory, disk or built.
+    """The table of ``rig`` for ``geometry`` (with its parameters), from memory, disk or built.
 
-    ``sphere_radius_m`` (metres, ``math.inf`` allowed) only affects ``calibrated``. ``cache_dir``
-    defaults to :func:`default_cache_dir`. A cache file that cannot be read is rebuilt and replaced.
+    ``cache_dir`` defaults to :func:`default_cache_dir`. A cache file that cannot be read is rebuilt
+    and replaced. Raises CalibrationError for a rig built for another geometry's convention.
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown stitching geometry {method!r} (choose from {', '.join(METHODS)})")
+    _check(rig, geometry)
     pano_size = (int(pano_size[0]), int(pano_size[1]))
-    radius = float(sphere_radius_m) if method == "calibrated" else math.inf
-    key = (rig.fingerprint(), method, pano_size, radius)
+    key = (rig.fingerprint(), geometry, pano_size)
     with _memory_lock:
         if key in _memory:
             _memory.move_to_end(key)
@@ -405,7 +401,7 @@ def get_lookup_table(
     path = path / _cache_name(key)
     table = load_table(path)
     if table is None:
-        table = build_lookup_table(rig, method, pano_size=pano_size, sphere_radius_m=radius)
+        table = build_lookup_table(rig, geometry, pano_size=pano_size)
         save_table(table, path)
     with _memory_lock:
         _memory[key] = table

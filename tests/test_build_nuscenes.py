@@ -144,7 +144,8 @@ def check_build(out: Path, nusc: NuScenes, root: Path, drivable_area: str) -> No
 def test_default_build_matches_devkit(reference_build, devkit, synth_root) -> None:
     check_build(reference_build, devkit, synth_root, "layer")
     manifest = read_manifest(reference_build)
-    assert manifest["panorama"] == {"height": 600, "width": 9600, "codec": "jpeg", "quality": 95, "geometry": "paper"}
+    assert manifest["panorama"] == {"height": 600, "width": 9600, "codec": "jpeg", "quality": 95, "geometry": "paper",
+                                   "sphere_radius_m": None}
     assert manifest["bev"] == {"size": [200, 200], "resolution_m": 0.5, "range_m": [-50, 50, -50, 50]}
 
 
@@ -271,10 +272,29 @@ def test_other_options_into_the_same_out_are_refused(synth_root, tmp_path) -> No
     assert "holds a build with other input or options" in result.output
 
 
+def test_sphere_radius_reaches_the_manifest_and_the_fingerprint(synth_root, tmp_path) -> None:
+    out = tmp_path / "out"
+    result = build(*common(synth_root, out, "--limit", "1", "--geometry", "calibrated", "--sphere-radius", "inf"))
+    assert result.exit_code == 0, result.output
+    panorama = read_manifest(out)["panorama"]
+    assert (panorama["geometry"], panorama["sphere_radius_m"]) == ("calibrated", "inf")
+    other = build(*common(synth_root, out, "--limit", "1", "--geometry", "calibrated", "--sphere-radius", "20"))
+    assert other.exit_code != 0 and "holds a build with other input or options" in other.output
+
+
 # ---- errors ---------------------------------------------------------------------------------------
 
 def test_wrong_root(tmp_path) -> None:
     assert_fails_naming(build(*common(tmp_path / "nowhere", tmp_path / "out")), str(tmp_path / "nowhere"))
+
+
+@pytest.mark.parametrize("geometry, radius", [("calibrated", "0"), ("calibrated", "-3"), ("calibrated", "nan"),
+                                              ("calibrated", "far"), ("paper", "20")])
+def test_bad_sphere_radius_is_a_usage_error(synth_root, tmp_path, geometry: str, radius: str) -> None:
+    out = tmp_path / "out"
+    result = build(*common(synth_root, out, "--geometry", geometry, "--sphere-radius", radius))
+    assert_fails_naming(result, f"--sphere-radius {radius}")
+    assert result.exit_code == 2 and not out.exists()
 
 
 def test_unknown_version(synth_root, tmp_path) -> None:

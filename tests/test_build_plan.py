@@ -64,7 +64,7 @@ def test_part_parses() -> None:
 
 
 @pytest.mark.parametrize("field, value, option", [
-    ("geometry", "fisheye", "--geometry"), ("codec", "webp", "--codec"), ("quality", 0, "--quality"),
+    ("codec", "webp", "--codec"), ("quality", 0, "--quality"),
     ("shard_size", 0, "--shard-size"), ("limit", 0, "--limit"), ("workers", 0, "--workers"),
 ])
 def test_bad_options_name_the_option(field: str, value, option: str) -> None:

@@ -130,6 +130,17 @@ def test_calibrated_build_of_val_and_test(synth_root, reference_build, tmp_path)
         assert difference.mean() > 1.0  # another rig and geometry: another panorama
 
 
+def test_sphere_radius_of_a_calibrated_build(synth_root, tmp_path) -> None:
+    out = tmp_path / "out"
+    result = build(synth_root, out, "--geometry", "calibrated", "--sphere-radius", "inf", "--splits", "test",
+                   "--limit", "1")
+    assert result.exit_code == 0, result.output
+    manifest = read_manifest(out)
+    assert manifest["panorama"]["sphere_radius_m"] == "inf" and manifest["source"]["rig"] == "calibrated"
+    refused = build(synth_root, tmp_path / "other", "--sphere-radius", "inf")
+    assert refused.exit_code == 2 and "--sphere-radius inf: only --geometry calibrated" in refused.output
+
+
 def test_limit(synth_root, tmp_path) -> None:
     out = tmp_path / "out"
     assert build(synth_root, out, "--limit", "4").exit_code == 0

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from stitcher import geometry_calibrated
 from stitcher.camera import Camera, Rig
+from stitcher.geometry import CalibratedGeometry, PaperGeometry
 from stitcher.geometry_calibrated import front_yaw, pixel_rays, projection
 from stitcher.lut import build_lookup_table
 from stitcher.panorama import panorama_to_ego, ray_directions
@@ -46,8 +47,8 @@ def sky_frame(rig: Rig, pano_size: tuple[int, int]) -> tuple[list[np.ndarray], n
 def test_sky_at_infinity_is_stitched_to_resampling_accuracy():
     rig = nuscenes_rig(SMALL_IMAGE)
     images, ideal = sky_frame(rig, SMALL_PANO)
-    calibrated = build_lookup_table(rig, "calibrated", pano_size=SMALL_PANO, sphere_radius_m=math.inf)
-    paper = build_lookup_table(rig, "paper", pano_size=SMALL_PANO)
+    calibrated = build_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=SMALL_PANO)
+    paper = build_lookup_table(rig, PaperGeometry(), pano_size=SMALL_PANO)
     got = psnr(calibrated.stitch(images), ideal)
     baseline = psnr(paper.stitch(images), ideal)
     assert got >= 35.0
@@ -80,15 +81,14 @@ def test_camera_pixel_to_sphere_point_and_back(index, u, v, radius):
 
 def test_every_pixel_of_the_real_rig_is_covered():
     for radius in (math.inf, geometry_calibrated.DEFAULT_SPHERE_RADIUS_M, 5.0):
-        table = build_lookup_table(nuscenes_rig(SMALL_IMAGE), "calibrated", pano_size=SMALL_PANO,
-                                   sphere_radius_m=radius)
+        table = build_lookup_table(nuscenes_rig(SMALL_IMAGE), CalibratedGeometry(radius), pano_size=SMALL_PANO)
         assert table.coverage.min() >= 1, radius
 
 
 @pytest.mark.parametrize("colour", [(0, 0, 0), (255, 255, 255), (37, 141, 230)])
 def test_constant_world_gives_a_constant_panorama(colour):
     rig = nuscenes_rig(SMALL_IMAGE)
-    table = build_lookup_table(rig, "calibrated", pano_size=SMALL_PANO)
+    table = build_lookup_table(rig, CalibratedGeometry(), pano_size=SMALL_PANO)
     images = [np.full((cam.height, cam.width, 3), colour, dtype=np.uint8) for cam in rig]
     pano = table.stitch(images)
     assert np.all(pano == np.array(colour, dtype=np.uint8))
@@ -116,5 +116,5 @@ def test_roll_and_principal_point_are_honoured():
                      front.nominal_fov_deg)
     rig = Rig(tuple(cams))
     images, ideal = sky_frame(rig, SMALL_PANO)
-    pano = build_lookup_table(rig, "calibrated", pano_size=SMALL_PANO, sphere_radius_m=math.inf).stitch(images)
+    pano = build_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=SMALL_PANO).stitch(images)
     assert psnr(pano, ideal) >= 35.0

@@ -10,6 +10,7 @@ import pytest
 from stitcher import lut
 from stitcher.camera import Camera, Rig
 from stitcher.errors import CalibrationError, DataError
+from stitcher.geometry import CalibratedGeometry, PaperGeometry
 from stitcher.synth.rig import nuscenes_rig
 
 IMAGE = (160, 90)
@@ -34,15 +35,15 @@ def empty_memory_cache():
     lut._memory.clear()
 
 
-@pytest.mark.parametrize("method", lut.METHODS)
-def test_kernels_agree(rig, images, method):
-    table = lut.build_lookup_table(rig, method, pano_size=PANO)
+@pytest.mark.parametrize("geometry", [PaperGeometry(), CalibratedGeometry()], ids=str)
+def test_kernels_agree(rig, images, geometry):
+    table = lut.build_lookup_table(rig, geometry, pano_size=PANO)
     assert np.array_equal(table.stitch(images, kernel="cv2"), table.stitch(images, kernel="numba"))
 
 
-@pytest.mark.parametrize("method", lut.METHODS)
-def test_weights_are_normalised_where_covered(rig, method):
-    table = lut.build_lookup_table(rig, method, pano_size=PANO)
+@pytest.mark.parametrize("geometry", [PaperGeometry(), CalibratedGeometry()], ids=str)
+def test_weights_are_normalised_where_covered(rig, geometry):
+    table = lut.build_lookup_table(rig, geometry, pano_size=PANO)
     height, width = table.pano_size
     total = np.zeros(PANO, dtype=np.int64)
     for cam, row0, col0, h, w, offset in table.segments:
@@ -54,34 +55,34 @@ def test_weights_are_normalised_where_covered(rig, method):
 
 
 def test_disk_cache_round_trip_and_memory_cache(rig, images, tmp_path):
-    first = lut.get_lookup_table(rig, "calibrated", pano_size=PANO, sphere_radius_m=math.inf, cache_dir=tmp_path)
-    assert lut.get_lookup_table(rig, "calibrated", pano_size=PANO, sphere_radius_m=math.inf,
+    first = lut.get_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=PANO, cache_dir=tmp_path)
+    assert lut.get_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=PANO,
                                 cache_dir=tmp_path) is first
     files = list(tmp_path.iterdir())
     assert len(files) == 1 and files[0].suffix == ".npz"  # no temporary left behind
     lut._memory.clear()
-    loaded = lut.get_lookup_table(rig, "calibrated", pano_size=PANO, sphere_radius_m=math.inf, cache_dir=tmp_path)
+    loaded = lut.get_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=PANO, cache_dir=tmp_path)
     assert loaded is not first
     assert np.array_equal(loaded.stitch(images), first.stitch(images))
     # A different radius, geometry or rig is a different table.
-    other = lut.get_lookup_table(rig, "calibrated", pano_size=PANO, sphere_radius_m=20.0, cache_dir=tmp_path)
+    other = lut.get_lookup_table(rig, CalibratedGeometry(20.0), pano_size=PANO, cache_dir=tmp_path)
     assert not np.array_equal(other.map1, first.map1)
-    lut.get_lookup_table(rig, "paper", pano_size=PANO, cache_dir=tmp_path)
+    lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=tmp_path)
     assert len(list(tmp_path.iterdir())) == 3
 
 
 def test_env_variable_sets_the_default_cache_dir(rig, tmp_path, monkeypatch):
     monkeypatch.setenv("ONEBEV_CACHE_DIR", str(tmp_path / "tables"))
-    lut.get_lookup_table(rig, "paper", pano_size=PANO)
+    lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO)
     assert len(list((tmp_path / "tables").glob("paper-*.npz"))) == 1
 
 
 def test_corrupt_cache_file_is_rebuilt(rig, images, tmp_path):
-    table = lut.get_lookup_table(rig, "paper", pano_size=PANO, cache_dir=tmp_path)
+    table = lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=tmp_path)
     (path,) = tmp_path.iterdir()
     path.write_bytes(path.read_bytes()[:1000])  # a truncated file, as a killed writer would leave
     lut._memory.clear()
-    rebuilt = lut.get_lookup_table(rig, "paper", pano_size=PANO, cache_dir=tmp_path)
+    rebuilt = lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=tmp_path)
     assert np.array_equal(rebuilt.stitch(images), table.stitch(images))
     assert lut.load_table(path) is not None  # replaced by a good file
 
@@ -90,11 +91,11 @@ def test_unwritable_cache_dir_is_named(rig, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     with pytest.raises(DataError, match="file/paper-.*cannot write"):
-        lut.get_lookup_table(rig, "paper", pano_size=PANO, cache_dir=blocker)
+        lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=blocker)
 
 
 def test_image_of_the_wrong_size_names_the_camera(rig, images):
-    table = lut.build_lookup_table(rig, "paper", pano_size=PANO)
+    table = lut.build_lookup_table(rig, PaperGeometry(), pano_size=PANO)
     bad = list(images)
     bad[2] = np.zeros((45, 80, 3), dtype=np.uint8)
     with pytest.raises(DataError, match="CAM_FRONT_LEFT.*80x45.*160x90"):
@@ -102,7 +103,7 @@ def test_image_of_the_wrong_size_names_the_camera(rig, images):
 
 
 def test_missing_image_names_the_camera(rig, images):
-    table = lut.build_lookup_table(rig, "calibrated", pano_size=PANO)
+    table = lut.build_lookup_table(rig, CalibratedGeometry(), pano_size=PANO)
     with pytest.raises(DataError, match="CAM_BACK_RIGHT: image is missing"):
         table.stitch(images[:5] + [None])
     with pytest.raises(DataError, match="expected 6"):
@@ -132,12 +133,12 @@ def test_camera_looking_nowhere_is_not_a_black_panorama():
     rig = Rig(tuple(Camera(c.name, c.width, c.height, c.intrinsics, up, c.translation, c.nominal_fov_deg)
                     for c in base))
     with pytest.raises(CalibrationError, match="no camera"):
-        lut.build_lookup_table(rig, "calibrated", pano_size=PANO)
+        lut.build_lookup_table(rig, CalibratedGeometry(), pano_size=PANO)
 
 
-def test_unknown_method_and_kernel(rig, images):
-    with pytest.raises(ValueError, match="geometry"):
-        lut.get_lookup_table(rig, "fisheye")
-    table = lut.build_lookup_table(rig, "paper", pano_size=PANO)
+def test_geometry_name_instead_of_object_and_unknown_kernel(rig, images):
+    with pytest.raises(TypeError, match="Geometry"):
+        lut.get_lookup_table(rig, "paper")
+    table = lut.build_lookup_table(rig, PaperGeometry(), pano_size=PANO)
     with pytest.raises(ValueError, match="kernel"):
         table.stitch(images, kernel="gpu")

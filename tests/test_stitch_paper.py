@@ -13,6 +13,7 @@ from stitcher import geometry_paper
 from stitcher.camera import Rig
 from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.codec import decode_image
+from stitcher.geometry import PaperGeometry
 from stitcher.lut import build_lookup_table, get_lookup_table
 from stitcher.panorama import ray_directions
 from stitcher.synth.rig import nuscenes_rig
@@ -35,7 +36,7 @@ def frame_0061(scene_0061):
 def test_reproduces_the_authors_panorama(frame_0061, scene_0061, tmp_path):
     rig, images = frame_0061
     reference = decode_image(scene_0061 / "reference_pano.webp")
-    table = get_lookup_table(rig, "paper", cache_dir=tmp_path)
+    table = get_lookup_table(rig, PaperGeometry(), cache_dir=tmp_path)
     assert table.coverage.min() >= 1  # every pixel of the real rig seen
     assert_reproduces_reference(table.stitch(images), reference, "png")  # lossless: as --codec png
 
@@ -87,7 +88,7 @@ def test_column_and_row_zero_are_never_sampled():
     rig = nuscenes_rig((160, 90))
     rng = np.random.default_rng(1)
     images = [rng.integers(0, 256, (90, 160, 3), dtype=np.uint8) for _ in rig]
-    table = build_lookup_table(rig, "paper", pano_size=(60, 960))
+    table = build_lookup_table(rig, PaperGeometry(), pano_size=(60, 960))
     before = table.stitch(images)
     for image in images:
         image[0, :] = 255 - image[0, :]
@@ -98,7 +99,7 @@ def test_column_and_row_zero_are_never_sampled():
 def test_blue_channel_decides_validity_at_the_image_border():
     """A sample reaching past the crop mixes in -1 per channel; it counts only if blue stays >= 0."""
     rig = nuscenes_rig((160, 90))
-    table = build_lookup_table(rig, "paper", pano_size=(60, 960))
+    table = build_lookup_table(rig, PaperGeometry(), pano_size=(60, 960))
     assert len(table.border_pixels) > 0
     panos = []
     for blue in (0, 255):
@@ -115,7 +116,7 @@ def test_blue_channel_decides_validity_at_the_image_border():
 
 def test_overlaps_are_plain_averages():
     rig = nuscenes_rig((160, 90))
-    table = build_lookup_table(rig, "paper", pano_size=(60, 960))
+    table = build_lookup_table(rig, PaperGeometry(), pano_size=(60, 960))
     images = [np.full((90, 160, 3), 10 * (i + 1), dtype=np.uint8) for i in range(6)]
     pano = table.stitch(images).reshape(-1, 3)
     assert table.coverage.min() >= 1  # the real rig sees every pixel, even with the paper's nominal FOVs

@@ -9,6 +9,7 @@ import pytest
 
 from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.codec import decode_image
+from stitcher.geometry import CalibratedGeometry, PaperGeometry
 from stitcher.lut import build_lookup_table
 from stitcher.synth import make_nuscenes
 from stitcher.synth.rig import nuscenes_rig
@@ -38,7 +39,7 @@ def synthetic_frame(tmp_path_factory):
 def test_calibrated_beats_paper_on_a_synthetic_frame(synthetic_frame):
     images, ideal = synthetic_frame
     rig = nuscenes_rig(IMAGE)
-    paper = psnr(build_lookup_table(rig, "paper").stitch(images), ideal)
-    calibrated = psnr(build_lookup_table(rig, "calibrated").stitch(images), ideal)
+    paper = psnr(build_lookup_table(rig, PaperGeometry()).stitch(images), ideal)
+    calibrated = psnr(build_lookup_table(rig, CalibratedGeometry()).stitch(images), ideal)
     # 400x225 cameras are 4-5x coarser than the panorama, which caps either method near 22 dB.
     assert calibrated >= paper + 2.0

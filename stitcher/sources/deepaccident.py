@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -23,6 +24,7 @@ from stitcher.camera import Rig, RigPool
 from stitcher.classes import DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
 from stitcher.codec import decode_image
 from stitcher.errors import BadFrameError, CalibrationError, DataError
+from stitcher.geometry import Geometry, PaperGeometry
 from stitcher.sources.base import DataSource, FrameRef
 from stitcher.sources.deepaccident_layout import AGENT, DeepAccidentLayout, Frame, read_bev_image
 from stitcher.sources.grids import DEEPACCIDENT_BEV
@@ -69,8 +71,9 @@ class DeepAccidentSource(DataSource):
     Args:
         root: DeepAccident data root (``<scenario_type>/`` folders; split files in it or in its
             ``split_txt_files/``).
-        rig: ``paper`` (the authors' stitcher inputs) or ``calibrated`` (true camera->ego poses), see
-            ``stitcher.sources.deepaccident_rig``. Pick the one matching ``--geometry``.
+        geometry: the stitching geometry; its ``rig_convention`` picks the rig built from the calib
+            files (``paper``: the authors' stitcher inputs, ``calibrated``: true camera->ego poses, see
+            ``stitcher.sources.deepaccident_rig``), tagged so that no other geometry stitches it.
 
     Raises:
         DataError: naming the option or the missing root.
@@ -80,12 +83,11 @@ class DeepAccidentSource(DataSource):
     classes = DEEPACCIDENT_CLASSES
     bev_grid = DEEPACCIDENT_BEV
 
-    def __init__(self, root: str | os.PathLike, *, rig: str = "paper"):
-        if rig not in RIG_CONVENTIONS:
-            raise DataError(f"rig {rig!r}: choose from {', '.join(RIG_CONVENTIONS)} (the build passes --geometry)")
+    def __init__(self, root: str | os.PathLike, *, geometry: Geometry = PaperGeometry()):
         self.layout = DeepAccidentLayout(root)
         self.root = self.layout.root
-        self.rig = rig
+        self.rig = geometry.rig_convention
+        self._make_rig = RIG_CONVENTIONS[self.rig]
 
     def default_splits(self) -> tuple[str, ...]:
         return DEFAULT_SPLITS
@@ -122,7 +124,7 @@ class DeepAccidentSource(DataSource):
     def _rig(self, calib_path: Path, sizes: Sequence[tuple[int, int]], rigs: RigPool) -> Rig:
         """The rig of one calib file, from ``rigs`` (one Rig object, so one table, per distinct rig)."""
         try:
-            return rigs.get(RIG_CONVENTIONS[self.rig](read_calib(calib_path), sizes))
+            return rigs.get(replace(self._make_rig(read_calib(calib_path), sizes), convention=self.rig))
         except CalibrationError as error:
             raise DataError(f"{calib_path}: {error}") from None
 

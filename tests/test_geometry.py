@@ -1,0 +1,138 @@
+"""The geometry registry: parsing the CLI strings, validation, what the fingerprint, manifest and cache
+record of a geometry, and the refusal of a rig built for another geometry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from stitcher import lut
+from stitcher.build import BuildOptions
+from stitcher.camera import Rig
+from stitcher.errors import CalibrationError, OneBevError
+from stitcher.geometry import (DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, CalibratedGeometry, PaperGeometry,
+                               resolve)
+from stitcher.geometry_calibrated import front_yaw, pixel_rays
+from stitcher.panorama import panorama_to_ego, ray_directions
+from stitcher.sources.deepaccident import DeepAccidentSource
+from stitcher.synth import make_deepaccident
+from stitcher.synth.rig import nuscenes_rig
+
+SMALL_IMAGE = (400, 225)
+SMALL_PANO = (75, 1200)
+
+
+def test_resolve_gives_each_geometry_with_its_default() -> None:
+    assert GEOMETRY_NAMES == ("paper", "calibrated")
+    assert resolve("paper") == PaperGeometry()
+    assert resolve("calibrated") == CalibratedGeometry(DEFAULT_SPHERE_RADIUS_M)
+    assert DEFAULT_SPHERE_RADIUS_M == 50.0
+
+
+@pytest.mark.parametrize("text, metres", [("inf", math.inf), ("Infinity", math.inf), ("20", 20.0),
+                                          ("2.5", 2.5), ("1e3", 1000.0)])
+def test_sphere_radius_text_is_parsed(text: str, metres: float) -> None:
+    assert resolve("calibrated", text).sphere_radius_m == metres
+
+
+@pytest.mark.parametrize("text", ["0", "-5", "nan", "-inf", "fifty", "", "50m"])
+def test_bad_sphere_radius_is_one_line_naming_the_option(text: str) -> None:
+    with pytest.raises(OneBevError, match=r"^--sphere-radius ") as error:
+        resolve("calibrated", text)
+    assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, math.nan, "20", True])
+def test_library_callers_get_the_same_check(value) -> None:
+    with pytest.raises(OneBevError, match=r"^--sphere-radius "):
+        CalibratedGeometry(value)
+
+
+def test_paper_refuses_a_radius_and_unknown_names_are_refused() -> None:
+    with pytest.raises(OneBevError, match=r"^--sphere-radius 20: only --geometry calibrated"):
+        resolve("paper", "20")
+    with pytest.raises(OneBevError, match=r"^--geometry fisheye: choose from paper, calibrated"):
+        resolve("fisheye")
+
+
+def test_manifest_entry() -> None:
+    assert PaperGeometry().manifest_entry() == {"geometry": "paper", "sphere_radius_m": None}
+    assert CalibratedGeometry().manifest_entry() == {"geometry": "calibrated", "sphere_radius_m": 50.0}
+    assert CalibratedGeometry(math.inf).manifest_entry() == {"geometry": "calibrated", "sphere_radius_m": "inf"}
+
+
+@given(radius=st.one_of(st.just(math.inf), st.floats(0.5, 1e4)))
+def test_radius_is_part_of_the_fingerprint(radius: float) -> None:
+    """Every radius other than the default changes the build fingerprint; equal radii agree."""
+    default = BuildOptions(geometry=CalibratedGeometry()).content()
+    chosen = BuildOptions(geometry=CalibratedGeometry(radius)).content()
+    assert (chosen == default) == (radius == DEFAULT_SPHERE_RADIUS_M)
+    assert BuildOptions(geometry=CalibratedGeometry(radius)).content() == chosen
+    assert chosen != BuildOptions(geometry=PaperGeometry()).content()
+
+
+def test_fingerprint_and_cache_names_of_earlier_builds_are_kept() -> None:
+    """paper and calibrated at the default radius fingerprint as they did when the geometry was a string,
+    so their OUT folders resume and their cache files are found."""
+    for geometry in (PaperGeometry(), CalibratedGeometry()):
+        assert BuildOptions(geometry=geometry).content()["geometry"] == geometry.name
+        assert "sphere_radius_m" not in BuildOptions(geometry=geometry).content()
+    key = ("0123456789abcdef", CalibratedGeometry(), (600, 9600))
+    assert lut._cache_name(key) == "calibrated-0123456789abcdef-600x9600-r50m-v1.npz"
+    assert lut._cache_name(("f", PaperGeometry(), (60, 960))) == "paper-f-60x960-v1.npz"
+    assert lut._cache_name(("f", CalibratedGeometry(math.inf), (60, 960))) == "calibrated-f-60x960-inf-v1.npz"
+
+
+def test_build_options_take_a_geometry_object_only() -> None:
+    with pytest.raises(TypeError, match="Geometry"):
+        BuildOptions(geometry="paper")
+
+
+def test_library_refuses_a_rig_built_for_another_geometry(tmp_path) -> None:
+    """DeepAccident builds one rig per geometry; stitching it with the other geometry is refused."""
+    make_deepaccident(tmp_path, scenarios_per_split={"train": 1, "val": 0, "test": 0}, frames_per_scenario=1,
+                      image_size=(64, 36), bev_size=40)
+    for geometry, other in ((PaperGeometry(), CalibratedGeometry()), (CalibratedGeometry(), PaperGeometry())):
+        (frame,) = DeepAccidentSource(tmp_path, geometry=geometry).plan(("train",))["train"]
+        assert frame.rig.convention == geometry.rig_convention
+        with pytest.raises(CalibrationError, match=f"'{geometry.rig_convention}' convention .* '{other.name}'"):
+            lut.get_lookup_table(frame.rig, other, pano_size=(30, 480), cache_dir=tmp_path / "cache")
+        with pytest.raises(CalibrationError):
+            lut.build_lookup_table(frame.rig, other, pano_size=(30, 480))
+    untagged = nuscenes_rig((64, 36))
+    assert untagged.convention is None
+    for geometry in (PaperGeometry(), CalibratedGeometry()):
+        geometry.check_rig(untagged)  # true camera poses fit every geometry
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(10 * np.log10(255.0**2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)))
+
+
+def _far_world(directions: np.ndarray) -> np.ndarray:
+    """A textured scene at infinity (checks in azimuth and elevation), BGR uint8."""
+    azimuth = np.arctan2(directions[..., 1], directions[..., 0])
+    elevation = np.arcsin(np.clip(directions[..., 2], -1, 1))
+    check = np.sin(azimuth * 30) * np.sin(elevation * 30)
+    colours = np.stack([128 + 90 * check, 128 + 60 * np.cos(azimuth * 7), 128 + 60 * np.sin(elevation * 11)], -1)
+    return np.clip(np.rint(colours), 0, 255).astype(np.uint8)
+
+
+def test_far_scene_stitches_better_at_infinity_than_at_the_default_radius() -> None:
+    """A scene at infinity has no parallax: the sphere at inf matches it, the 50 m sphere shows seams."""
+    rig = nuscenes_rig(SMALL_IMAGE)
+    images = [_far_world(pixel_rays(cam)) for cam in rig]
+    ideal = _far_world(ray_directions(*SMALL_PANO) @ panorama_to_ego(front_yaw(rig)).T)
+    at = {radius: _psnr(lut.build_lookup_table(rig, CalibratedGeometry(radius), pano_size=SMALL_PANO)
+                        .stitch(images), ideal) for radius in (DEFAULT_SPHERE_RADIUS_M, math.inf)}
+    assert at[math.inf] >= 30.0
+    assert at[math.inf] >= at[DEFAULT_SPHERE_RADIUS_M] + 6.0, at
+
+
+def test_rig_convention_is_not_in_the_fingerprint() -> None:
+    rig = nuscenes_rig((64, 36))
+    assert Rig(rig.cameras, convention="paper").fingerprint() == rig.fingerprint()
