@@ -11,10 +11,8 @@ model preset under ``model_name``); :func:`checkpoint_config` reads both layouts
 
 from __future__ import annotations
 
-import os
 import random
 import shutil
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,27 +21,18 @@ import torch
 
 from onebev_model import OneBEV
 from onebev_model.training_config import TrainConfig
+from stitcher.atomic import write_atomic
 from stitcher.errors import DataError, OneBevError
-
-
-def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
-    """Let ``write`` fill a temporary file beside ``path``, then rename it: a crash never leaves a truncated file."""
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(temporary)
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
 
 
 def save_atomic(state: dict[str, Any], path: Path) -> None:
     """Write ``state`` to ``path`` atomically."""
-    _replace_atomically(path, lambda temporary: torch.save(state, temporary))
+    write_atomic(path, lambda temporary: torch.save(state, temporary))
 
 
 def copy_atomic(source: Path, target: Path) -> None:
     """Copy ``source`` to ``target`` atomically (best.pt from last.pt)."""
-    _replace_atomically(target, lambda temporary: shutil.copyfile(source, temporary))
+    write_atomic(target, lambda temporary: shutil.copyfile(source, temporary))
 
 
 def load_checkpoint(path: str | Path, option: str = "--checkpoint") -> dict[str, Any]:

@@ -2,7 +2,7 @@
 
 A :class:`ShardDataset` indexes frames from the manifest's per-shard frame counts, so building it
 opens no HDF5 file: each DataLoader worker opens the shards it touches itself, after the fork
-(h5py handles must not cross a fork). A sample is the panorama decoded with cv2, resized to the
+(h5py handles must not cross a fork). A sample is the panorama decoded by ``stitcher.codec``, resized to the
 network input with bilinear interpolation (as the reference pipeline does), converted to RGB, plus
 its BEV masks; :func:`collate` turns a list of samples into float tensors.
 
@@ -22,17 +22,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from stitcher.codec import decode_panorama
 from stitcher.errors import DataError
 from stitcher.shards import ShardReader, manifest_shards, read_manifest
-
-
-def decode_panorama(encoded: bytes | np.ndarray, source: str) -> np.ndarray:
-    """Decode a JPEG/PNG panorama to (H, W, 3) uint8 BGR; ``source`` names it in the error."""
-    buffer = np.frombuffer(encoded, dtype=np.uint8) if isinstance(encoded, bytes) else encoded
-    image = cv2.imdecode(buffer, cv2.IMREAD_COLOR) if buffer.size else None
-    if image is None:
-        raise DataError(f"{source}: the panorama is not a decodable image")
-    return image
 
 
 def to_network_input(pano_bgr: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:

@@ -8,7 +8,6 @@ evaluation batch, precision), so a checkpoint is used the way it was trained.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ from onebev_model.metrics import format_table
 from onebev_model.model import OneBEV
 from onebev_model.training import Reporter, autocast_context, evaluate
 from onebev_model.training_config import TrainConfig
+from stitcher.atomic import write_text_atomic
 from stitcher.codec import decode_image
 from stitcher.errors import DataError, OneBevError
 from stitcher.shards import read_manifest
@@ -132,9 +132,7 @@ class EvalReport:
 
     def write_json(self, path: Path) -> None:
         """Write :meth:`to_dict` to ``path`` (complete or not at all)."""
-        temporary = path.with_name(f".{path.name}.tmp")
-        temporary.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        os.replace(temporary, path)
+        write_text_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
 
 def evaluate_split(trained: TrainedModel, data_dir: str | Path, split: str, *, baseline: bool = False,

@@ -35,6 +35,7 @@ from onebev_model.checkpointing import (
 from onebev_model.data import ShardDataset, collate, worker_error_message, worker_init
 from onebev_model.metrics import BevIoU
 from onebev_model.training_config import TrainConfig
+from stitcher.atomic import write_text_atomic
 from stitcher.errors import DataError, OneBevError
 from stitcher.shards import read_manifest
 
@@ -216,9 +217,7 @@ def keep_log_rows(path: Path, keep, *, jsonl: bool) -> None:
     else:
         header, rows = lines[:1], lines[1:]
         kept = header + [line for line, row in zip(rows, csv.DictReader(lines)) if keep(row)]
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text("".join(kept))
-    os.replace(temporary, path)
+    write_text_atomic(path, "".join(kept))
 
 
 def open_tensorboard(run_dir: Path):
@@ -334,12 +333,12 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
             "global_batch": global_batch, "accum_steps": accum_steps,
             "torch": torch.__version__, "python": platform.python_version(),
         }
-        (run_dir / "config.json").write_text(json.dumps(config_record, indent=2) + "\n")
+        write_text_atomic(run_dir / "config.json", json.dumps(config_record, indent=2) + "\n")
         if checkpoint is not None:
             keep_log_rows(loss_log, lambda row: int(row["step"]) <= step, jsonl=False)
             keep_log_rows(metrics_log, lambda row: row["epoch"] <= epoch, jsonl=True)
         if not loss_log.exists():
-            loss_log.write_text("epoch,step,loss,lr\n")
+            write_text_atomic(loss_log, "epoch,step,loss,lr\n")
         tensorboard = open_tensorboard(run_dir)
 
     preset_batch = "" if cfg.global_batch in (None, global_batch) else f" (not the configured {cfg.global_batch})"

@@ -27,7 +27,6 @@ import json
 import multiprocessing
 import os
 import queue
-import socket
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -39,6 +38,7 @@ import cv2
 import numba
 import numpy as np
 
+from stitcher.atomic import stale_temporaries, write_text_atomic
 from stitcher.camera import Rig
 from stitcher.codec import CODECS, decode_image, encode_panorama
 from stitcher.errors import DataError, OneBevError
@@ -212,12 +212,7 @@ def plan_shards(frames_by_split: dict[str, list[FrameRef]], shard_size: int, bas
 
 
 def _write_json(path: Path, payload: Any) -> None:
-    """Write JSON to a temporary name and rename it into place (atomic on POSIX)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # Parts on several machines share OUT: the host keeps two equal PIDs from sharing a name.
-    tmp = path.with_name(f".{path.name}.tmp-{socket.gethostname()}-{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=1, sort_keys=True) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(payload, indent=1, sort_keys=True) + "\n")
 
 
 def _read_json(path: Path) -> Any:
@@ -261,9 +256,8 @@ def _receipt(out_dir: Path, shard: ShardPlan) -> Receipt | None:
 def _remove_stale_temporaries(out_dir: Path, shard: ShardPlan) -> None:
     """Delete leftovers of a killed writer of this shard (never another part's live shard)."""
     final = out_dir / shard.relpath
-    if final.parent.is_dir():
-        for path in final.parent.glob(f"{final.name}?*"):
-            path.unlink(missing_ok=True)
+    for path in stale_temporaries(final):
+        path.unlink(missing_ok=True)
     if final.exists():  # renamed into place but its receipt never written: rebuild it
         final.unlink()
 

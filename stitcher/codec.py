@@ -64,6 +64,7 @@ def encode_panorama(image: np.ndarray, codec: str = "jpeg", quality: int = 95) -
     return buffer.tobytes()
 
 
-def decode_panorama(data: bytes) -> np.ndarray:
-    """Decode an encoded panorama (as stored in a shard) to (H, W, 3) uint8 BGR."""
-    return decode_image_bytes(data, "panorama")
+def decode_panorama(data: bytes, source: str = "panorama") -> np.ndarray:
+    """Decode an encoded panorama (as stored in a shard) to (H, W, 3) uint8 BGR; ``source`` (e.g. the
+    shard and frame) names it in errors, which include a truncated JPEG (DataError)."""
+    return decode_image_bytes(data, source)

@@ -13,7 +13,6 @@ renamed so that processes racing on the same table never see a partial file.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import threading
 import zipfile
@@ -26,6 +25,7 @@ import cv2
 import numba
 import numpy as np
 
+from stitcher.atomic import write_atomic
 from stitcher.camera import Rig
 from stitcher.errors import CalibrationError, DataError
 from stitcher.geometry import Geometry
@@ -354,22 +354,19 @@ def _cache_name(key: tuple) -> str:
 
 
 def save_table(table: LookupTable, path: Path) -> None:
-    """Write ``table`` to ``path`` atomically (temporary file in the same folder, then rename).
+    """Write ``table`` to ``path`` atomically (:func:`stitcher.atomic.write_atomic`).
 
     Raises:
         DataError: naming the file when the cache folder cannot be written.
     """
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(temporary, "wb") as handle:
+    def write(temporary: Path) -> None:
+        with open(temporary, "wb") as handle:  # a file object: np.savez would append .npz to a name
             np.savez(handle, **{f.name: getattr(table, f.name) for f in fields(table)})
-        os.replace(temporary, path)
+
+    try:
+        write_atomic(path, write)
     except OSError as error:
         raise DataError(f"{path}: cannot write the lookup table cache ({error.strerror or error})") from None
-    finally:
-        with contextlib.suppress(OSError):  # gone after the rename, or never created
-            temporary.unlink()
 
 
 def load_table(path: Path) -> LookupTable | None:

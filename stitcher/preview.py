@@ -10,7 +10,6 @@ vehicle as a dot at the centre and an arrow pointing forward.
 from __future__ import annotations
 
 import functools
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from stitcher.atomic import write_atomic
 from stitcher.codec import decode_image_bytes
 from stitcher.errors import OneBevError
 from stitcher.palette import bev_to_screen, colorize, palette
@@ -268,13 +268,8 @@ def _percent_text(value: float) -> str:
 
 
 def _save_png(fig: Figure, out_path: str | Path) -> None:
-    """Render to ``<name>.tmp<pid>`` beside the target, then rename: a killed run leaves no half PNG."""
-    out_path = Path(out_path)
-    tmp = out_path.with_name(f"{out_path.name}.tmp{os.getpid()}")
+    """Render atomically (:func:`stitcher.atomic.write_atomic`): a killed run leaves no half PNG."""
     try:
-        fig.savefig(tmp, format="png", dpi=_DPI)
-        os.replace(tmp, out_path)
+        write_atomic(out_path, lambda temporary: fig.savefig(temporary, format="png", dpi=_DPI))
     except OSError as err:
         raise OneBevError(f"{out_path}: cannot write the picture ({err.strerror or err})") from err
-    finally:
-        tmp.unlink(missing_ok=True)

@@ -21,6 +21,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from stitcher.atomic import commit, temporary_path, write_text_atomic
 from stitcher.errors import DataError
 
 MANIFEST_NAME = "manifest.json"
@@ -62,11 +63,6 @@ def file_sha256(path: str | Path) -> str:
     return digest.hexdigest()
 
 
-def _temporary(path: Path) -> Path:
-    """A sibling name for a file being written; it never ends in ``.h5`` or ``.json``."""
-    return path.with_name(f"{path.name}.tmp-{os.getpid()}")
-
-
 def _storable_text(value: object) -> bool:
     """Whether an HDF5 UTF-8 string can hold ``value``: a non-empty str, valid UTF-8, no NUL."""
     if not isinstance(value, str) or not value or "\0" in value:
@@ -102,7 +98,7 @@ class ShardWriter:
         self._scenes: list[str] = []
         self._timestamps: list[int] = []
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = _temporary(self.path)
+        self._tmp = temporary_path(self.path)
         self._file: h5py.File | None = h5py.File(self._tmp, "w")
         try:
             attrs = {"dataset": dataset, "split": split, "classes": json.dumps(list(self.classes)),
@@ -170,9 +166,7 @@ class ShardWriter:
             self._file.close()
             self._file = None
             digest = file_sha256(self._tmp)
-            with open(self._tmp, "rb") as fh:
-                os.fsync(fh.fileno())  # the renamed name must never point at unflushed data
-            os.replace(self._tmp, self.path)
+            commit(self._tmp, self.path)
         except BaseException:
             self.abort()
             raise
@@ -331,17 +325,16 @@ def make_manifest(*, dataset: str, classes: Sequence[str], panorama: dict, bev: 
 
 
 def write_manifest(out_dir: str | Path, manifest: dict) -> Path:
-    """Validate and write ``OUT/manifest.json`` atomically (sorted keys, indented); returns its path."""
+    """Validate and write ``OUT/manifest.json`` atomically (sorted keys, indented); returns its path.
+
+    Parts finishing at once may all write it: each writes the same content under its own temporary
+    name and the last rename wins, so a reader always sees one whole manifest.
+    """
     problem = _manifest_problem(manifest)
     if problem:
         raise ValueError(f"invalid manifest: {problem}")
     path = Path(out_dir) / MANIFEST_NAME
-    tmp = _temporary(path)
-    try:
-        tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True, ensure_ascii=False) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=True, ensure_ascii=False) + "\n")
     return path
 
 

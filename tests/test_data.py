@@ -104,6 +104,20 @@ def test_corrupt_shard_names_file_and_frame(tmp_path):
     assert "\n" not in message and "shard-00001.h5" in message and "frame 0" in message
 
 
+def test_truncated_jpeg_panorama_is_refused_naming_shard_and_frame(tmp_path):
+    """A cut JPEG (which some libjpeg builds pad with grey) is refused by the one panorama decoder."""
+    out = write_toy_shards(tmp_path, {"train": 1})
+    pano, bev = toy_frame(np.random.default_rng(1), (48, 768))
+    cut = cv2.imencode(".jpg", pano)[1].tobytes()[:-40]
+    with ShardWriter(out / "train" / "shard-00000.h5", dataset="nuscenes-360", split="train",
+                     classes=NUSCENES_CLASSES) as writer:
+        writer.append(pano=cut, bev=bev, frame_id="train-0", scene="scene-0", timestamp=0)
+        writer.commit()
+    dataset = ShardDataset([(out / "train" / "shard-00000.h5", 1)], NUSCENES_CLASSES, (24, 384))
+    with pytest.raises(DataError, match=r"shard-00000\.h5 frame 0: truncated JPEG"):
+        dataset[0]
+
+
 def test_worker_error_message_keeps_a_plain_message():
     assert worker_error_message(DataError("x.h5 frame 2: bad")) == "x.h5 frame 2: bad"
 

@@ -17,6 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from stitcher.atomic import stale_temporaries
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.shards import (
@@ -124,8 +125,8 @@ def test_killed_writer_leaves_only_a_temporary_name(tmp_path):
     path = tmp_path / "train" / "shard-00000.h5"
     result = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(path)], capture_output=True)
     assert result.returncode == -9, result.stderr
-    left = [p.name for p in path.parent.iterdir()]
-    assert len(left) == 1 and left[0].startswith("shard-00000.h5.tmp-") and not path.exists()
+    left = list(path.parent.iterdir())
+    assert len(left) == 1 and left == stale_temporaries(path) and not path.exists()
     with pytest.raises(DataError, match="missing"):
         len(ShardReader(path))
 

@@ -1,10 +1,9 @@
-"""Atomic file writers: every file goes to a temporary name first and is renamed when complete."""
+"""Writers of the synthetic datasets' files, all through the one atomic writer (``stitcher.atomic``)."""
 
 from __future__ import annotations
 
 import io
 import json
-import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -13,14 +12,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-
-def write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary sibling and ``os.replace`` (parents created)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+from stitcher.atomic import write_bytes_atomic as write_bytes
 
 
 def write_json(path: Path, obj: Any) -> None:

@@ -1,0 +1,76 @@
+"""The one way files are written: to a temporary name beside the target, flushed, then renamed.
+
+A file under its final name is therefore always complete, whoever reads it and whenever the writer
+was killed. The temporary name carries the host, the process and the thread, so writers on several
+machines sharing one folder (``--part`` jobs) or threads of one process never share a temporary
+file; two writers of the same file race only on the final ``os.replace``, which is atomic, so the
+file is one writer's whole content. Leftovers of killed writers are found by
+:func:`stale_temporaries`, which follows the same naming.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+_MARK = ".tmp-"
+
+
+def temporary_path(path: str | os.PathLike) -> Path:
+    """``.<name>.tmp-<host>-<pid>-<thread>`` beside ``path`` (hidden; never ends in the target's suffix)."""
+    path = Path(path)
+    host = socket.gethostname().replace(os.sep, "_") or "host"
+    return path.with_name(f".{path.name}{_MARK}{host}-{os.getpid()}-{threading.get_ident()}")
+
+
+def stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Every temporary file of ``path`` (of any host or process) that exists now."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    return sorted(path.parent.glob(f".{path.name}{_MARK}*"))
+
+
+def commit(temporary: Path, path: str | os.PathLike) -> None:
+    """Flush ``temporary`` to disk and rename it to ``path`` (a finished :func:`temporary_path` file)."""
+    with open(temporary, "rb") as handle:
+        os.fsync(handle.fileno())  # the final name must never point at data still in the page cache
+    os.replace(temporary, path)
+    with contextlib.suppress(OSError):  # make the rename itself durable where the platform allows it
+        folder = os.open(Path(path).parent, os.O_RDONLY)
+        try:
+            os.fsync(folder)
+        finally:
+            os.close(folder)
+
+
+def write_atomic(path: str | os.PathLike, writer: Callable[[Path], Any]) -> None:
+    """Let ``writer`` fill a temporary file beside ``path`` (parents created), then :func:`commit` it.
+
+    ``writer`` receives the temporary path and writes the whole file there. On any error the
+    temporary file is removed and the error propagates; ``path`` is then untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = temporary_path(path)
+    try:
+        writer(temporary)
+        commit(temporary, path)
+    finally:
+        with contextlib.suppress(OSError):  # gone after the rename, or never created
+            temporary.unlink()
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """:func:`write_atomic` of ``data``."""
+    write_atomic(path, lambda temporary: temporary.write_bytes(data))
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """:func:`write_atomic` of ``text`` as UTF-8."""
+    write_bytes_atomic(path, text.encode("utf-8"))

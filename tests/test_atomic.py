@@ -1,0 +1,86 @@
+"""The atomic writer: whole files only, no leftovers, one naming, safe when two processes race."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import socket
+from pathlib import Path
+
+import pytest
+
+from stitcher.atomic import stale_temporaries, temporary_path, write_atomic, write_bytes_atomic
+from stitcher.shards import MANIFEST_NAME, make_manifest, read_manifest, write_manifest
+
+
+def test_temporary_name_carries_host_and_pid_beside_the_target(tmp_path) -> None:
+    target = tmp_path / "manifest.json"
+    temporary = temporary_path(target)
+    assert temporary.parent == tmp_path and temporary.name.startswith(".manifest.json.tmp-")
+    assert socket.gethostname().replace(os.sep, "_") in temporary.name and f"-{os.getpid()}-" in temporary.name
+    assert temporary.suffix != ".json"
+    assert stale_temporaries(target) == []
+    temporary.write_text("left by a killed writer")
+    (tmp_path / ".other.json.tmp-h-1-2").write_text("another file's temporary")
+    assert stale_temporaries(target) == [temporary]
+
+
+def test_write_replaces_whole_and_creates_parents(tmp_path) -> None:
+    target = tmp_path / "a" / "b" / "file.bin"
+    write_bytes_atomic(target, b"first")
+    write_bytes_atomic(target, b"second, longer")
+    assert target.read_bytes() == b"second, longer"
+    assert sorted(p.name for p in target.parent.iterdir()) == ["file.bin"]
+
+
+def test_failed_writer_leaves_the_old_file_and_no_temporary(tmp_path) -> None:
+    target = tmp_path / "file.txt"
+    target.write_text("old")
+
+    def half_then_fail(temporary: Path) -> None:
+        temporary.write_text("half")
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError, match="killed"):
+        write_atomic(target, half_then_fail)
+    assert target.read_text() == "old" and stale_temporaries(target) == []
+
+
+def _manifest(frames: int) -> dict:
+    return make_manifest(
+        dataset="nuscenes-360", classes=["drivable_area"],
+        panorama={"height": 600, "width": 9600, "codec": "jpeg", "quality": 95, "geometry": "paper",
+                  "sphere_radius_m": None},
+        bev={"size": [200, 200], "resolution_m": 0.5, "range_m": [-50, 50, -50, 50]},
+        splits={"train": {"frames": frames, "scenes": 1,
+                          "shards": [{"file": "train/shard-00000.h5", "frames": frames, "sha256": "0" * 64}]}},
+        skipped=[], source={"name": "nuscenes", "padding": "x" * 200_000})  # big enough to be written in pieces
+
+
+def _write_manifest_repeatedly(out: str, times: int, start) -> None:
+    start.wait()
+    for _ in range(times):
+        write_manifest(out, _manifest(frames=7))
+
+
+def test_two_processes_writing_the_manifest_at_once(tmp_path) -> None:
+    """Two --part jobs finishing together both write manifest.json: a reader only ever sees it whole."""
+    context = multiprocessing.get_context("spawn")
+    start = context.Event()
+    writers = [context.Process(target=_write_manifest_repeatedly, args=(str(tmp_path), 60, start))
+               for _ in range(2)]
+    for writer in writers:
+        writer.start()
+    start.set()
+    expected, reads = _manifest(frames=7), 0
+    while any(writer.is_alive() for writer in writers):
+        if (tmp_path / MANIFEST_NAME).exists():
+            assert read_manifest(tmp_path) == expected
+            reads += 1
+    for writer in writers:
+        writer.join()
+        assert writer.exitcode == 0
+    assert json.loads((tmp_path / MANIFEST_NAME).read_text()) == expected
+    assert stale_temporaries(tmp_path / MANIFEST_NAME) == []
+    assert reads > 0
