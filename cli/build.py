@@ -10,9 +10,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import click
-from tqdm import tqdm
 
 from cli.errors import BadFlag, OneLineGroup, user_error
+from cli.progress import ProgressBar
 from stitcher.build import (CODECS, BuildOptions, BuildSummary, Part, PreparedBuild, prepare_build, run_build,
                             write_manifest_only)
 from stitcher.errors import OneBevError
@@ -141,25 +141,11 @@ def _build(make_source: Callable[[Geometry], DataSource], *, out: Path, splits: 
             click.echo(f"wrote {prepared.out_dir / 'manifest.json'}")
             return
         click.echo(_plan_line(prepared), err=True)
-        with tqdm(total=prepared.todo_frames, unit="frame", dynamic_ncols=True, disable=None) as bar:
-            summary = run_build(prepared, progress=_FrameBar(bar))
+        with ProgressBar(unit="frame", total=prepared.todo_frames) as bar:
+            summary = run_build(prepared, progress=bar.advance)
     except OneBevError as error:
         raise user_error(error) from None
     click.echo(format_summary(prepared, summary))
-
-
-class _FrameBar:
-    """:func:`run_build`'s progress callback drawn as a tqdm bar (frames/s, ETA), skipped frames in its postfix."""
-
-    def __init__(self, bar: tqdm):
-        self.bar = bar
-        self.skipped = 0
-
-    def __call__(self, built: int, skipped: int) -> None:
-        if skipped:
-            self.skipped += skipped
-            self.bar.set_postfix(skipped=self.skipped, refresh=False)
-        self.bar.update(built + skipped)
 
 
 def _plan_line(prepared: PreparedBuild) -> str:

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import click
 import numpy as np
-from tqdm import tqdm
 
 from cli.errors import OneLineCommand, check_split, user_error
+from cli.progress import ProgressBar
 from onebev_model.metrics import format_table
+from stitcher.atomic import write_text_atomic
 from stitcher.compare import Comparison, compare_shard_sets, plot_psnr
 from stitcher.errors import OneBevError
 
@@ -76,17 +76,15 @@ def main(a: Path, b: Path, splits: tuple[str, ...], json_path: Path | None, plot
         for split in splits:
             check_split(a, split)
             check_split(b, split)
-        with tqdm(unit="frame", dynamic_ncols=True, disable=None) as bar:
-            comparison = compare_shard_sets(a, b, splits or None, progress=bar.update)
+        with ProgressBar(unit="frame") as bar:
+            comparison = compare_shard_sets(a, b, splits or None, progress=bar.advance)
         if plot is not None:
             plot_psnr(comparison, plot)
     except OneBevError as error:
         raise user_error(error) from None
     click.echo(format_comparison(comparison))
     if json_path is not None:
-        temporary = json_path.with_name(f".{json_path.name}.tmp-{os.getpid()}")
-        temporary.write_text(json.dumps(comparison.to_json(), indent=1, allow_nan=False) + "\n")
-        os.replace(temporary, json_path)
+        write_text_atomic(json_path, json.dumps(comparison.to_json(), indent=1, allow_nan=False) + "\n")
         click.echo(f"wrote {json_path}")
     if plot is not None:
         click.echo(f"wrote {plot}")

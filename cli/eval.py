@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from cli.errors import OneLineCommand, check_split, user_error
-from cli.train import BarReporter
+from cli.progress import ProgressBar
 from onebev_model.inference import evaluate_split, load_trained
 from onebev_model.training import pick_device
 from stitcher.errors import OneBevError
@@ -36,7 +36,7 @@ def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, basel
         check_split(data, split)
         trained = load_trained(checkpoint, pick_device(device))
         report = evaluate_split(trained, data, split, baseline=baseline, batch_size=batch_size,
-                                num_workers=num_workers, reporter=BarReporter())
+                                num_workers=num_workers, reporter=ProgressBar())
     except OneBevError as error:
         raise user_error(error) from None
     click.echo(f"{checkpoint} on {data} / {split}: {report.scores['frames']} frames")

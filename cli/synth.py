@@ -7,9 +7,9 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import click
-from tqdm import tqdm
 
 from cli.errors import OneLineGroup, user_error
+from cli.progress import ProgressBar
 from stitcher.errors import OneBevError
 
 if TYPE_CHECKING:
@@ -38,29 +38,14 @@ _PREVIEW = click.option("--preview", type=click.Path(dir_okay=False), default=No
                         help="Also write a contact sheet (FILE.png) of the first key frame: six cameras and its map.")
 
 
-def _progress_bar(unit: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
-    """A ``progress(done, total)`` callback drawing a tqdm bar (off without a terminal), and its closer."""
-    bar: list[tqdm] = []
-
-    def update(done: int, total: int) -> None:
-        if not bar:
-            bar.append(tqdm(total=total, unit=unit, disable=None))
-        bar[0].update(done - bar[0].n)
-
-    return update, lambda: bar and bar[0].close()
-
-
 def _run(make: Callable[..., dict], unit: str, preview: str | None, sheet: Callable[[], np.ndarray],
          **kwargs) -> None:
     """Synthesise with a progress bar, then write the contact sheet ``sheet()`` to ``preview`` if asked."""
     from stitcher.synth.contact_sheet import write_contact_sheet
 
-    update, close = _progress_bar(unit)
     try:
-        try:
-            summary = make(progress=update, **kwargs)
-        finally:
-            close()
+        with ProgressBar(unit=unit) as bar:
+            summary = make(progress=bar.reached, **kwargs)
         if preview is not None:
             write_contact_sheet(preview, sheet())
             summary["preview"] = preview

@@ -3,37 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
 from pathlib import Path
-from typing import TypeVar
 
 import click
-from tqdm import tqdm
 
 from cli.errors import BadFlag, OneLineCommand, check_split, user_error
+from cli.progress import ProgressBar
 from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help
 from onebev_model.training import saved_config, train
 from stitcher.errors import OneBevError
-
-T = TypeVar("T")
-
-
-class BarReporter:
-    """Progress bars (loss, lr, it/s, ETA) that turn themselves off without a terminal."""
-
-    def __init__(self) -> None:
-        self._bar: tqdm | None = None
-
-    def progress(self, items: Iterable[T], total: int, description: str) -> Iterable[T]:
-        self._bar = tqdm(items, total=total, desc=description, dynamic_ncols=True, disable=None, leave=False)
-        return self._bar
-
-    def step(self, values: dict[str, float]) -> None:
-        if self._bar is not None:
-            self._bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.3g}", refresh=False)
-
-    def info(self, text: str) -> None:
-        tqdm.write(text)
 
 
 def _override_options(command):
@@ -109,7 +87,7 @@ def main(data: Path, preset: str | None, run_dir: Path, device: str, resume: boo
         if cfg.eval_every:
             check_split(data, cfg.val_split, "--val-split")
         summary = train(data, run_dir, cfg, device=device, resume=resume, pretrained=pretrained,
-                        reporter=BarReporter())
+                        reporter=ProgressBar())
     except OneBevError as error:
         raise user_error(error) from None
     if summary:

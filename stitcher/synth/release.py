@@ -18,6 +18,7 @@ import cv2
 import h5py
 import numpy as np
 
+from stitcher.atomic import write_atomic
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
 from stitcher.sources.release import LABEL_DATASET, LABEL_FOLDER, LABEL_SUFFIX, LAYOUTS, PANORAMA_SUFFIX
 from stitcher.synth.files import write_bytes
@@ -54,12 +55,12 @@ def release_stems(dataset: str, count: int, first: int = 0) -> list[str]:
 
 
 def write_release_labels(path: Path, labels: np.ndarray) -> None:
-    """An authors' label file: dataset ``labels``, gzip 9, written under a temporary name first."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with h5py.File(tmp, "w") as file:
-        file.create_dataset(LABEL_DATASET, data=labels, compression="gzip", compression_opts=9)
-    os.replace(tmp, path)
+    """An authors' label file: dataset ``labels``, gzip 9, written atomically (``stitcher.atomic``)."""
+    def write(temporary: Path) -> None:
+        with h5py.File(temporary, "w") as file:
+            file.create_dataset(LABEL_DATASET, data=labels, compression="gzip", compression_opts=9)
+
+    write_atomic(path, write)
 
 
 def make_release(root: str | os.PathLike, dataset: str, frames: Mapping[str, int], *, seed: int = 0,
