@@ -90,20 +90,10 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float(10 * np.log10(255.0**2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)))
 
 
-def checkerboard_sky(directions: np.ndarray) -> np.ndarray:
-    """BGR texture at infinity: smooth 12-degree checks in azimuth/elevation (..., 3) -> uint8."""
-    azimuth = np.arctan2(directions[..., 1], directions[..., 0])
-    elevation = np.arcsin(np.clip(directions[..., 2], -1, 1))
-    check = np.sin(azimuth * 30) * np.sin(elevation * 30)
-    colours = np.stack([128 + 90 * check, 128 + 60 * np.cos(azimuth * 7), 128 + 60 * np.sin(elevation * 11)], -1)
-    return np.clip(np.rint(colours), 0, 255).astype(np.uint8)
-
-
 def quality_rows() -> list[str]:
     """PSNR of each geometry against ideal panoramas: synthetic frames and a sky at infinity."""
-    from stitcher.geometry_calibrated import front_yaw, pixel_rays
-    from stitcher.panorama import panorama_to_ego, ray_directions
     from stitcher.synth import make_nuscenes
+    from stitcher.synth.far_scene import far_scene
     from stitcher.synth.rig import nuscenes_rig
 
     variants = [PaperGeometry(), CalibratedGeometry(), CalibratedGeometry(math.inf)]
@@ -124,8 +114,7 @@ def quality_rows() -> list[str]:
             rows.append(f"{'synthetic 400x225 ' + ideal_path.stem[:8]:<28}"
                         + "".join(f"{psnr(t.stitch(images), ideal):18.2f}" for t in tables))
     rig = nuscenes_rig()
-    images = [checkerboard_sky(pixel_rays(cam)) for cam in rig]
-    ideal = checkerboard_sky(ray_directions() @ panorama_to_ego(front_yaw(rig)).T)
+    images, ideal = far_scene(rig)
     tables = [build_lookup_table(rig, geometry) for geometry in variants]
     rows.append(f"{'sky at infinity 1600x900':<28}" + "".join(f"{psnr(t.stitch(images), ideal):18.2f}" for t in tables))
     return rows

@@ -16,10 +16,9 @@ from stitcher.camera import Rig
 from stitcher.errors import CalibrationError, OneBevError
 from stitcher.geometry import (DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, CalibratedGeometry, PaperGeometry,
                                resolve)
-from stitcher.geometry_calibrated import front_yaw, pixel_rays
-from stitcher.panorama import panorama_to_ego, ray_directions
 from stitcher.sources.deepaccident import DeepAccidentSource
 from stitcher.synth import make_deepaccident
+from stitcher.synth.far_scene import far_scene
 from stitcher.synth.rig import nuscenes_rig
 
 SMALL_IMAGE = (400, 225)
@@ -113,20 +112,10 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float(10 * np.log10(255.0**2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)))
 
 
-def _far_world(directions: np.ndarray) -> np.ndarray:
-    """A textured scene at infinity (checks in azimuth and elevation), BGR uint8."""
-    azimuth = np.arctan2(directions[..., 1], directions[..., 0])
-    elevation = np.arcsin(np.clip(directions[..., 2], -1, 1))
-    check = np.sin(azimuth * 30) * np.sin(elevation * 30)
-    colours = np.stack([128 + 90 * check, 128 + 60 * np.cos(azimuth * 7), 128 + 60 * np.sin(elevation * 11)], -1)
-    return np.clip(np.rint(colours), 0, 255).astype(np.uint8)
-
-
 def test_far_scene_stitches_better_at_infinity_than_at_the_default_radius() -> None:
     """A scene at infinity has no parallax: the sphere at inf matches it, the 50 m sphere shows seams."""
     rig = nuscenes_rig(SMALL_IMAGE)
-    images = [_far_world(pixel_rays(cam)) for cam in rig]
-    ideal = _far_world(ray_directions(*SMALL_PANO) @ panorama_to_ego(front_yaw(rig)).T)
+    images, ideal = far_scene(rig, SMALL_PANO)
     at = {radius: _psnr(lut.build_lookup_table(rig, CalibratedGeometry(radius), pano_size=SMALL_PANO)
                         .stitch(images), ideal) for radius in (DEFAULT_SPHERE_RADIUS_M, math.inf)}
     assert at[math.inf] >= 30.0
