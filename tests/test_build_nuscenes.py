@@ -227,7 +227,7 @@ def test_resume_after_kill_gives_the_same_shards(synth_root, reference_build, tm
         with h5py.File(path, "r") as h5:
             assert len(h5["frame_id"]) == len(h5["pano"]) > 0
     done_before = {p.name for p in (out / ".build" / "done").glob("*.json")}
-    stale = out / "mini_val" / "shard-00000.h5.tmp-999999"
+    stale = out / "mini_val" / ".shard-00000.h5.tmp-otherhost-999999-1"  # stitcher.atomic's naming
     stale.parent.mkdir(exist_ok=True)
     stale.write_bytes(b"left by a killed writer")
 
