@@ -183,8 +183,9 @@ class Rig:
         return digest.hexdigest()[:16]
 
     def matches(self, other: Rig) -> bool:
-        """Whether every camera of ``other`` matches this rig's (:meth:`Camera.matches`)."""
-        return len(self) == len(other) and all(a.matches(b) for a, b in zip(self, other))
+        """Whether ``other`` has this rig's convention and every camera matches (:meth:`Camera.matches`)."""
+        return self.convention == other.convention and len(self) == len(other) \
+            and all(a.matches(b) for a, b in zip(self, other))
 
     @classmethod
     def from_nuscenes(

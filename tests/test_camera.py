@@ -147,3 +147,4 @@ def test_rig_pool_keeps_the_first_rig_of_each_group():
     moved = _rig(shift=np.array([0.01, 0, 0]))
     assert pool.get(moved) is moved and pool.get(_rig(shift=np.array([0.01, 2e-5, 0]))) is moved
     assert pool.get(_rig(shift=np.array([-2e-5, 0, 0]))) is first and len(pool) == 2
+    assert not Rig(first.cameras, convention="paper").matches(Rig(first.cameras, convention="calibrated"))
