@@ -8,8 +8,9 @@ once before timing (a warm page cache, as a second pass over a local copy sees).
 
 Columns: "ms/frame" is wall time per frame of that step alone on one thread; "x read" divides a
 row's ms/frame by the "read files" row of the same dataset. Import rows are whole runs of the
-pipeline with 1 worker, in-process: "whole" from plan to manifest, "steady" between the first and
-the last finished frame (what a long import runs at), shard size 256.
+pipeline: 1 worker in-process, shard size 256, "whole" from plan to manifest, "steady" between the
+first and the last finished frame (what a long import runs at); 2 workers, shard size 128 (so that
+both work), steady, ms/frame being wall time over all frames.
 
     .venv/bin/python bench/bench_import.py [--quick]
 """
@@ -31,6 +32,7 @@ from stitcher.sources.release import ReleaseSource
 from stitcher.synth.release import make_release, release_panorama
 
 TARGET_FPS = 200.0
+SHARD_SIZE = 256
 HEADER = ("dataset", "step or run (1 thread)", "frames", "ms/frame", "frames/s", "x read")
 
 
@@ -66,10 +68,12 @@ def dataset_rows(dataset: str, frames: int, panoramas: list[bytes], tmp: Path) -
                  ("panorama: full decode (not done)", per_frame_ms(planned[:16], decode_check))]
         rows += [(dataset, name, str(len(planned) if "decode" not in name else 16), f"{ms:.2f}", f"{1000 / ms:.0f}",
                   f"{ms / floor:.1f}") for name, ms in steps]
-        run = timed_build(source, tmp / f"{dataset}-out", tmp / "cache", workers=1, shard_size=256)
-    for label, fps in (("import, 1 worker, whole", run["fps"]), ("import, 1 worker, steady", run["steady_fps"])):
-        rows.append((dataset, label, str(run["frames"]), f"{1000 / fps:.2f}", f"{fps:.0f}",
-                     f"{1000 / fps / floor:.1f}"))
+        single = timed_build(source, tmp / f"{dataset}-1", tmp / "cache", workers=1, shard_size=SHARD_SIZE)
+    pool = timed_build(source, tmp / f"{dataset}-2", tmp / "cache", workers=2, shard_size=SHARD_SIZE // 2)
+    for label, fps, frames in (("import, 1 worker, whole", single["fps"], single["frames"]),
+                               ("import, 1 worker, steady", single["steady_fps"], single["frames"]),
+                               ("import, 2 workers, steady", pool["steady_fps"], pool["frames"])):
+        rows.append((dataset, label, str(frames), f"{1000 / fps:.2f}", f"{fps:.0f}", f"{1000 / fps / floor:.1f}"))
     return rows
 
 
