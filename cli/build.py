@@ -165,7 +165,8 @@ def format_summary(prepared: PreparedBuild, summary: BuildSummary) -> str:
     lines.append(f"built {summary.built_frames} frames ({summary.skipped_frames} skipped) in "
                  f"{summary.built_shards} shards, kept {summary.kept_shards}; "
                  f"{summary.wall_s:.1f} s, {summary.frames_per_s:.1f} frames/s")
-    lines.append(f"{summary.rigs} distinct camera rigs (one lookup table each)")
+    if summary.rigs:  # an import of stitched panoramas has none
+        lines.append(f"{summary.rigs} distinct camera rigs (one lookup table each)")
     lines += summary.notes
     if summary.manifest_written:
         lines.append(f"wrote {prepared.out_dir / 'manifest.json'}")
