@@ -15,6 +15,8 @@ from cli.errors import BadFlag, OneLineGroup, user_error
 from cli.progress import ProgressBar
 from stitcher.build import (CODECS, BuildOptions, BuildSummary, Part, PreparedBuild, prepare_build, run_build,
                             write_manifest_only)
+from stitcher.camera_subset import CameraSubset
+from stitcher.classes import DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS
 from stitcher.errors import OneBevError
 from stitcher.geometry import DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, Geometry, resolve
 from stitcher.sources.base import DataSource
@@ -45,6 +47,9 @@ def build_options(command: Callable) -> Callable:
                           "sphere the panorama is projected from, a positive number of metres or inf (no "
                           "parallax: seamless for far scenes) "
                           f"[default: {DEFAULT_SPHERE_RADIUS_M:g}]."),
+        click.option("--cameras", default=None, metavar="NAME,...",
+                     help="Stitch only these cameras (dataset channel names), as if the others had failed: "
+                          "where only dropped cameras see, the panorama is black [default: all six]."),
         click.option("--codec", type=click.Choice(CODECS), default="jpeg", show_default=True,
                      help="Panorama encoding."),
         click.option("--quality", type=click.IntRange(1, 100), default=95, show_default=True,
@@ -92,7 +97,8 @@ def nuscenes(root: Path, version: str, drivable_area: str, class_set: str, min_v
     if min_visibility is not None and class_set == "map":
         raise BadFlag(f"--min-visibility {min_visibility}: needs --classes map+objects")
 
-    def source(_: Geometry) -> DataSource:  # nuScenes rigs are true camera poses: every geometry fits
+    # nuScenes rigs are true camera poses (every geometry fits) and image sizes come from the tables.
+    def source(_: Geometry, __: CameraSubset) -> DataSource:
         from stitcher.sources.nuscenes import NuScenesSource  # imports the devkit (~1.5 s)
         from stitcher.sources.nuscenes_objects import ObjectLabels
 
@@ -100,7 +106,7 @@ def nuscenes(root: Path, version: str, drivable_area: str, class_set: str, min_v
         click.echo(f"loading nuScenes {version} tables from {root} ...", err=True)
         return NuScenesSource(root, version, drivable_area=drivable_area, objects=objects)
 
-    _build(source, **common)
+    _build(source, NUSCENES_CAMERAS, **common)
 
 
 @main.command("deepaccident")
@@ -113,29 +119,32 @@ def deepaccident(root: Path, **common) -> None:
     The rig follows --geometry: paper feeds the stitcher lidar_to_Camera_* as the authors do,
     calibrated uses true camera->ego poses decomposed from the calib files.
     """
-    def source(geometry: Geometry) -> DataSource:
+    def source(geometry: Geometry, cameras: CameraSubset) -> DataSource:
         from stitcher.sources.deepaccident import DeepAccidentSource
 
-        return DeepAccidentSource(root, geometry=geometry)
+        return DeepAccidentSource(root, geometry=geometry, cameras=cameras)
 
-    _build(source, **common)
+    _build(source, DEEPACCIDENT_CAMERAS, **common)
 
 
-def _build(make_source: Callable[[Geometry], DataSource], *, out: Path, splits: str | None, workers: int | None,
-           shard_size: int, geometry: str, codec: str, quality: int, limit: int | None, skip_bad: bool, part: Part,
-           cache_dir: Path | None, manifest_only: bool, sphere_radius: str | None = None) -> None:
+def _build(make_source: Callable[[Geometry, CameraSubset], DataSource], camera_names: tuple[str, ...], *, out: Path,
+           splits: str | None, workers: int | None, shard_size: int, geometry: str, cameras: str | None, codec: str,
+           quality: int, limit: int | None, skip_bad: bool, part: Part, cache_dir: Path | None, manifest_only: bool,
+           sphere_radius: str | None = None) -> None:
     """Plan, build this part and print the summary; every OneBevError becomes a one-line error.
 
     ``geometry`` and ``sphere_radius`` are the flags' text, resolved here into the one geometry object
-    that ``make_source`` and the build options receive.
+    that ``make_source`` and the build options receive; ``cameras`` is checked against the dataset's
+    ``camera_names`` into the subset both receive too.
     """
     try:
         chosen_geometry = resolve(geometry, sphere_radius)  # a refused value is "--flag VALUE: why", exit 2
+        kept = CameraSubset.parse(cameras, camera_names)  # likewise "--cameras NAME: unknown camera ..."
         options = BuildOptions(geometry=chosen_geometry, codec=codec, quality=quality, shard_size=shard_size,
-                               limit=limit, skip_bad=skip_bad, part=part, cache_dir=cache_dir,
+                               limit=limit, skip_bad=skip_bad, part=part, cache_dir=cache_dir, cameras=kept,
                                **({"workers": workers} if workers else {}))
         chosen = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
-        prepared = prepare_build(make_source(chosen_geometry), out, options=options, splits=chosen)
+        prepared = prepare_build(make_source(chosen_geometry, kept), out, options=options, splits=chosen)
         if manifest_only:
             write_manifest_only(prepared)
             click.echo(f"wrote {prepared.out_dir / 'manifest.json'}")

@@ -40,6 +40,7 @@ import numpy as np
 
 from stitcher.atomic import stale_temporaries, write_text_atomic
 from stitcher.camera import Rig
+from stitcher.camera_subset import CameraSubset
 from stitcher.codec import CODECS, decode_image, encode_panorama
 from stitcher.errors import DataError, OneBevError
 from stitcher.geometry import Geometry, PaperGeometry
@@ -98,6 +99,7 @@ class BuildOptions:
     workers: int = field(default_factory=available_cores)
     part: Part = Part()
     cache_dir: Path | None = None
+    cameras: CameraSubset | None = None  # --cameras; None stitches all six
 
     def __post_init__(self) -> None:
         if not isinstance(self.geometry, Geometry):
@@ -115,7 +117,8 @@ class BuildOptions:
 
     def content(self) -> dict[str, Any]:
         """The options that change shard contents (part, workers, skip_bad and caching do not)."""
-        return {**self.geometry.content(), "codec": self.codec, "quality": self.quality,
+        cameras = self.cameras.content() if self.cameras is not None else {}
+        return {**self.geometry.content(), **cameras, "codec": self.codec, "quality": self.quality,
                 "shard_size": self.shard_size, "limit": self.limit}
 
 
@@ -303,8 +306,12 @@ class _Worker:
         """One frame's encoded panorama (stitched here unless the source has it encoded) and BEV label."""
         pano = self.source.panorama(frame)
         if pano is None:
-            images = [decode_image(path) for path in frame.image_paths]
-            table = get_lookup_table(frame.rig, self.options.geometry, cache_dir=self.options.cache_dir)
+            kept = self.options.cameras
+            # A dropped camera's image is never read.
+            images = [decode_image(path) if kept is None or kept.keeps(index) else None
+                      for index, path in enumerate(frame.image_paths)]
+            table = get_lookup_table(frame.rig, self.options.geometry, cache_dir=self.options.cache_dir,
+                                     cameras=kept)
             pano = encode_panorama(table.stitch(images), self.options.codec, self.options.quality)
         return pano, self.source.labels(frame)
 
@@ -344,7 +351,7 @@ class _Worker:
 
     def table(self, rig: Rig) -> None:
         """Build (or load) a rig's lookup table so that later shards only read the disk cache."""
-        get_lookup_table(rig, self.options.geometry, cache_dir=self.options.cache_dir)
+        get_lookup_table(rig, self.options.geometry, cache_dir=self.options.cache_dir, cameras=self.options.cameras)
 
 
 _WORKER: _Worker | None = None
@@ -488,7 +495,8 @@ def _manifest(prepared: PreparedBuild, receipts: dict[int, Receipt]) -> dict[str
     return make_manifest(
         dataset=source.dataset, classes=list(source.classes),
         panorama={"height": PANO_HEIGHT, "width": PANO_WIDTH, "codec": options.codec,
-                  "quality": options.quality, **options.geometry.manifest_entry()},
+                  "quality": options.quality, **options.geometry.manifest_entry(),
+                  **(options.cameras.content() if options.cameras is not None else {})},  # absent: all six
         bev={"size": list(grid.size), "resolution_m": grid.resolution_m, "range_m": list(grid.range_m)},
         splits=splits,
         skipped=[item for s in prepared.shards for item in receipts[s.ordinal].skipped],

@@ -7,8 +7,10 @@ result depends on the image content (the paper geometry's border rule) are liste
 float sampling positions and recomputed exactly after the fast pass.
 
 Tables are cached in memory (a few, least recently used) and on disk as ``.npz`` files keyed by
-the rig fingerprint, the geometry with its parameters and the panorama size, written to a temporary name and
-renamed so that processes racing on the same table never see a partial file.
+the rig fingerprint, the geometry with its parameters, the panorama size and the cameras kept
+(``--cameras``: a dropped camera is left out of the table, so a pixel only it saw stays black),
+written to a temporary name and renamed so that processes racing on the same table never see a
+partial file.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import numpy as np
 
 from stitcher.atomic import write_atomic
 from stitcher.camera import Rig
+from stitcher.camera_subset import CameraSubset
 from stitcher.errors import CalibrationError, DataError
 from stitcher.geometry import Geometry
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, CameraSampling
@@ -107,12 +110,24 @@ class LookupTable:
                               self.border_x, self.border_y, self.border_weights, self.boxes)
         return out
 
+    @property
+    def used_cameras(self) -> frozenset[int]:
+        """Indices of the cameras the table samples; the others' images may be None."""
+        return frozenset(self.segments[:, 0].tolist()) | frozenset(self.border_cameras.tolist())
+
     def _checked(self, images: Sequence[np.ndarray | None]) -> list[np.ndarray]:
-        """The images as C-contiguous uint8 arrays, after checking them against the cameras."""
+        """The images as C-contiguous uint8 arrays, after checking them against the cameras.
+
+        A camera the table does not sample gets a 1-pixel stand-in (never read) where its image is None.
+        """
         if len(images) != len(self.names):
             raise DataError(f"expected {len(self.names)} camera images (C1..C6), got {len(images)}")
         checked = []
-        for name, (width, height), image in zip(self.names, self.sizes, images):
+        used = self.used_cameras
+        for index, (name, (width, height), image) in enumerate(zip(self.names, self.sizes, images)):
+            if image is None and index not in used:
+                checked.append(np.zeros((1, 1, 3), np.uint8))
+                continue
             if image is None:
                 raise DataError(f"camera {name}: image is missing")
             if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
@@ -265,9 +280,12 @@ def _border_entries(windows: list[_Window], border: np.ndarray) -> dict[str, np.
     }
 
 
-def build_lookup_table(rig: Rig, geometry: Geometry, *,
-                       pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH)) -> LookupTable:
+def build_lookup_table(rig: Rig, geometry: Geometry, *, pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH),
+                       cameras: CameraSubset | None = None) -> LookupTable:
     """Compute the table of ``rig`` for ``geometry`` (no caching; see :func:`get_lookup_table`).
+
+    ``cameras`` (default: all) leaves the dropped cameras out: every other pixel keeps the weights the
+    kept cameras have among themselves, so where only kept cameras contribute nothing changes.
 
     Raises:
         CalibrationError: when the rig was built for another geometry's convention, or no camera
@@ -281,6 +299,8 @@ def build_lookup_table(rig: Rig, geometry: Geometry, *,
     for index in range(len(rig)):
         runs, box = _column_runs(rig, geometry, index, pano_size)
         boxes.append(box)
+        if cameras is not None and not cameras.keeps(index):
+            continue
         for cols in runs:
             sampling = geometry.sampling(rig, index, pano_size, np.arange(cols.start, cols.stop))
             cam_windows, cam_border = _windows(index, sampling, cols.start)
@@ -349,8 +369,9 @@ def _check(rig: Rig, geometry: Geometry) -> None:
 
 
 def _cache_name(key: tuple) -> str:
-    fingerprint, geometry, (height, width) = key
-    return f"{geometry.name}-{fingerprint}-{height}x{width}{geometry.cache_tag}-v{TABLE_FORMAT}.npz"
+    fingerprint, geometry, (height, width), cameras = key
+    camera_tag = "" if cameras is None else cameras.cache_tag
+    return f"{geometry.name}-{fingerprint}-{height}x{width}{geometry.cache_tag}{camera_tag}-v{TABLE_FORMAT}.npz"
 
 
 def save_table(table: LookupTable, path: Path) -> None:
@@ -380,16 +401,19 @@ def load_table(path: Path) -> LookupTable | None:
 
 def get_lookup_table(
     rig: Rig, geometry: Geometry, *, pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH),
-    cache_dir: str | os.PathLike | None = None,
+    cache_dir: str | os.PathLike | None = None, cameras: CameraSubset | None = None,
 ) -> LookupTable:
-    """The table of ``rig`` for ``geometry`` (with its parameters), from memory, disk or built.
+    """The table of ``rig`` for ``geometry`` (with its parameters) and ``cameras`` (default: all), from
+    memory, disk or built.
 
     ``cache_dir`` defaults to :func:`default_cache_dir`. A cache file that cannot be read is rebuilt
     and replaced. Raises CalibrationError for a rig built for another geometry's convention.
     """
     _check(rig, geometry)
     pano_size = (int(pano_size[0]), int(pano_size[1]))
-    key = (rig.fingerprint(), geometry, pano_size)
+    if cameras is not None and cameras.is_full:
+        cameras = None  # the same table as no subset
+    key = (rig.fingerprint(), geometry, pano_size, cameras)
     with _memory_lock:
         if key in _memory:
             _memory.move_to_end(key)
@@ -398,7 +422,7 @@ def get_lookup_table(
     path = path / _cache_name(key)
     table = load_table(path)
     if table is None:
-        table = build_lookup_table(rig, geometry, pano_size=pano_size)
+        table = build_lookup_table(rig, geometry, pano_size=pano_size, cameras=cameras)
         save_table(table, path)
     with _memory_lock:
         _memory[key] = table

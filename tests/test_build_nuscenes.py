@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -30,9 +31,13 @@ from pyquaternion import Quaternion
 from build_checks import assert_fails_naming
 from reference_checks import assert_reproduces_reference
 from cli.build import main
-from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
+from stitcher.camera_subset import CameraSubset
+from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.codec import decode_panorama
+from stitcher.geometry import PaperGeometry
+from stitcher.lut import get_lookup_table
 from stitcher.shards import file_sha256, read_manifest
+from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.sources.nuscenes_map import patch_devkit_multilinestring, rasterizer_for
 from stitcher.synth import make_nuscenes
 from test_nuscenes_objects import independent_mask, levelled
@@ -203,6 +208,40 @@ def test_object_options_are_checked_at_the_edge(synth_root, tmp_path) -> None:
     result = build(*common(synth_root, tmp_path / "out", "--classes", "map+objects", "--min-visibility", "5"))
     assert result.exit_code == 2 and "--min-visibility" in result.output
     assert not (tmp_path / "out").exists()
+
+
+FIVE_CAMERAS = "CAM_BACK,CAM_BACK_LEFT,CAM_FRONT,CAM_FRONT_RIGHT,CAM_BACK_RIGHT"  # CAM_FRONT_LEFT dropped
+
+
+def test_five_camera_build_never_reads_the_dropped_camera(broken_root, synth_root, tmp_path) -> None:
+    """Without CAM_FRONT_LEFT's images: pixels only kept cameras see equal the six-camera build's."""
+    shutil.rmtree(broken_root / "samples" / "CAM_FRONT_LEFT")
+    out, full = tmp_path / "five", tmp_path / "six"
+    result = build(*common(broken_root, out, "--cameras", FIVE_CAMERAS, "--codec", "png", "--limit", "1"))
+    assert result.exit_code == 0, result.output
+    assert build(*common(synth_root, full, "--codec", "png", "--limit", "1")).exit_code == 0
+    assert read_manifest(out)["panorama"]["cameras"] == FIVE_CAMERAS.split(",")
+    assert "cameras" not in read_manifest(full)["panorama"]  # all six: the manifest of before
+    frame = NuScenesSource(synth_root, "v1.0-mini").plan(["mini_train"], 1)["mini_train"][0]
+    every = get_lookup_table(frame.rig, PaperGeometry()).coverage
+    kept = get_lookup_table(frame.rig, PaperGeometry(), cameras=CameraSubset.parse(FIVE_CAMERAS, NUSCENES_CAMERAS))
+    kept_only = (kept.coverage == every) & (every > 0)  # no dropped camera contributes there
+    with h5py.File(out / "mini_train/shard-00000.h5") as five, h5py.File(full / "mini_train/shard-00000.h5") as six:
+        assert five["frame_id"][0] == six["frame_id"][0] == frame.frame_id.encode()
+        ours, theirs = (decode_panorama(h5["pano"][0].tobytes()) for h5 in (five, six))
+        np.testing.assert_array_equal(five["bev"][0], six["bev"][0])
+    assert kept_only.mean() > 0.6
+    np.testing.assert_array_equal(ours[kept_only], theirs[kept_only])
+    assert (ours[kept.coverage == 0] == 0).all() and (kept.coverage == 0).mean() > 0.05  # black columns
+    # The camera list is part of the fingerprint: six cameras into the five-camera OUT are refused.
+    again = build(*common(synth_root, out, "--codec", "png", "--limit", "1"))
+    assert again.exit_code == 1 and "other input or options" in again.output
+
+
+def test_an_unknown_camera_lists_the_valid_ones(synth_root, tmp_path) -> None:
+    result = build(*common(synth_root, tmp_path / "out", "--cameras", "CAM_FRONT,CAM_TOP"))
+    assert result.exit_code == 2 and "--cameras CAM_TOP: unknown camera" in result.output
+    assert ", ".join(NUSCENES_CAMERAS) in result.output and not (tmp_path / "out").exists()
 
 
 def wait_for(predicate, timeout: float = 60.0) -> None:

@@ -149,6 +149,17 @@ def test_limit(synth_root, tmp_path) -> None:
     assert splits["train"]["scenes"] == 2
 
 
+def test_camera_subset_never_reads_a_dropped_camera(broken_root, tmp_path) -> None:
+    for folder in broken_root.glob("*/ego_vehicle/Camera_FrontLeft"):
+        shutil.rmtree(folder)
+    out = tmp_path / "out"
+    result = build(broken_root, out, "--cameras", "Camera_Front,Camera_Back", "--limit", "1")
+    assert result.exit_code == 0, result.output
+    assert read_manifest(out)["panorama"]["cameras"] == ["Camera_Back", "Camera_Front"]
+    unknown = build(broken_root, tmp_path / "x", "--cameras", "CAM_FRONT")
+    assert unknown.exit_code == 2 and ", ".join(DEEPACCIDENT_CAMERAS) in unknown.output
+
+
 # ---- errors ---------------------------------------------------------------------------------------
 
 def val_frame(root: Path, position: int = 1) -> tuple[str, Path]:

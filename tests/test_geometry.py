@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 from stitcher import lut
 from stitcher.build import BuildOptions
 from stitcher.camera import Rig
+from stitcher.camera_subset import CameraSubset
+from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.errors import CalibrationError, OneBevError
 from stitcher.geometry import (DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, CalibratedGeometry, PaperGeometry,
                                resolve)
@@ -77,13 +79,15 @@ def test_radius_is_part_of_the_fingerprint(radius: float) -> None:
 def test_fingerprint_and_cache_names_of_earlier_builds_are_kept() -> None:
     """paper and calibrated at the default radius fingerprint as they did when the geometry was a string,
     so their OUT folders resume and their cache files are found."""
+    all_six = CameraSubset.parse(None, NUSCENES_CAMERAS)  # --cameras left out
     for geometry in (PaperGeometry(), CalibratedGeometry()):
         assert BuildOptions(geometry=geometry).content()["geometry"] == geometry.name
         assert "sphere_radius_m" not in BuildOptions(geometry=geometry).content()
-    key = ("0123456789abcdef", CalibratedGeometry(), (600, 9600))
+        assert BuildOptions(geometry=geometry, cameras=all_six).content() == BuildOptions(geometry=geometry).content()
+    key = ("0123456789abcdef", CalibratedGeometry(), (600, 9600), None)  # None: every camera
     assert lut._cache_name(key) == "calibrated-0123456789abcdef-600x9600-r50m-v1.npz"
-    assert lut._cache_name(("f", PaperGeometry(), (60, 960))) == "paper-f-60x960-v1.npz"
-    assert lut._cache_name(("f", CalibratedGeometry(math.inf), (60, 960))) == "calibrated-f-60x960-inf-v1.npz"
+    assert lut._cache_name(("f", PaperGeometry(), (60, 960), None)) == "paper-f-60x960-v1.npz"
+    assert lut._cache_name(("f", CalibratedGeometry(math.inf), (60, 960), None)) == "calibrated-f-60x960-inf-v1.npz"
 
 
 def test_build_options_take_a_geometry_object_only() -> None:

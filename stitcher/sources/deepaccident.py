@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from stitcher.camera import Rig, RigPool
+from stitcher.camera_subset import CameraSubset
 from stitcher.classes import DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
 from stitcher.codec import decode_image
 from stitcher.errors import BadFrameError, CalibrationError, DataError
@@ -74,6 +75,8 @@ class DeepAccidentSource(DataSource):
         geometry: the stitching geometry; its ``rig_convention`` picks the rig built from the calib
             files (``paper``: the authors' stitcher inputs, ``calibrated``: true camera->ego poses, see
             ``stitcher.sources.deepaccident_rig``), tagged so that no other geometry stitches it.
+        cameras: the cameras the build stitches (``--cameras``, default all); a dropped camera's images
+            are never opened, not even for its size.
 
     Raises:
         DataError: naming the option or the missing root.
@@ -83,9 +86,11 @@ class DeepAccidentSource(DataSource):
     classes = DEEPACCIDENT_CLASSES
     bev_grid = DEEPACCIDENT_BEV
 
-    def __init__(self, root: str | os.PathLike, *, geometry: Geometry = PaperGeometry()):
+    def __init__(self, root: str | os.PathLike, *, geometry: Geometry = PaperGeometry(),
+                 cameras: CameraSubset | None = None):
         self.layout = DeepAccidentLayout(root)
         self.root = self.layout.root
+        self.cameras = cameras
         self.rig = geometry.rig_convention
         self._make_rig = RIG_CONVENTIONS[self.rig]
 
@@ -106,15 +111,19 @@ class DeepAccidentSource(DataSource):
         return {split: self._frame_refs(split, frames, sizes, rigs) for split, frames in listed.items()}
 
     def _image_sizes(self, frames: Sequence[Frame]) -> list[tuple[int, int]]:
-        """(width, height) of each camera, C1..C6, from the first frame whose six images decode.
+        """(width, height) of each camera, C1..C6, from the first frame whose (kept) images decode.
 
         Later frames are held to these sizes when stitched; a frame with a broken image is left
-        for the build to report (or skip), so it does not stop the plan.
+        for the build to report (or skip), so it does not stop the plan. A dropped camera, never
+        stitched, is given the first kept camera's size.
         """
         first_error = None
         for frame in frames:
+            paths = self.layout.image_paths(frame)
+            kept = self.cameras.kept if self.cameras is not None else range(len(paths))
             try:
-                return [(image.shape[1], image.shape[0]) for image in map(decode_image, self.layout.image_paths(frame))]
+                sizes = {index: decode_image(paths[index]).shape[1::-1] for index in kept}
+                return [tuple(sizes.get(index, sizes[kept[0]])) for index in range(len(paths))]
             except DataError as error:
                 first_error = first_error or error
         raise first_error or DataError(f"{self.root}: no frames listed")

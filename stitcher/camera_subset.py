@@ -1,0 +1,63 @@
+"""``--cameras``: the cameras of the rig a build stitches, the others dropped as if they had failed.
+
+A subset keeps the rig whole (the paper geometry measures every camera against C4, CAM_FRONT, which
+may itself be dropped) and only leaves the dropped cameras out of the lookup table: where a kept and a
+dropped camera overlap, the kept one alone is used, and a panorama pixel no kept camera sees is black.
+Dropped cameras' images are never read.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from stitcher.errors import OneBevError
+
+
+@dataclass(frozen=True)
+class CameraSubset:
+    """Kept cameras as indices into the rig's C1..C6 order, with the dataset's channel names.
+
+    Attributes:
+        names: every camera of the dataset, C1..C6 (``NUSCENES_CAMERAS`` or ``DEEPACCIDENT_CAMERAS``).
+        kept: indices of the kept cameras, ascending, at least one.
+    """
+
+    names: tuple[str, ...]
+    kept: tuple[int, ...]
+
+    @classmethod
+    def parse(cls, text: str | None, names: Sequence[str]) -> CameraSubset:
+        """The ``--cameras NAME,...`` choice among ``names``; None or empty text keeps all of them.
+
+        Raises:
+            OneBevError: naming the first unknown camera and listing the valid ones.
+        """
+        names = tuple(names)
+        chosen = [part.strip() for part in (text or "").split(",") if part.strip()]
+        for name in chosen:
+            if name not in names:
+                raise OneBevError(f"--cameras {name}: unknown camera (valid: {', '.join(names)})")
+        kept = tuple(sorted({names.index(name) for name in chosen})) or tuple(range(len(names)))
+        return cls(names, kept)
+
+    @property
+    def is_full(self) -> bool:
+        return len(self.kept) == len(self.names)
+
+    @property
+    def kept_names(self) -> list[str]:
+        return [self.names[i] for i in self.kept]
+
+    def keeps(self, index: int) -> bool:
+        return index in self.kept
+
+    def content(self) -> dict[str, Any]:
+        """What the build fingerprint records: nothing for all cameras, so full builds resume as before."""
+        return {} if self.is_full else {"cameras": self.kept_names}
+
+    @property
+    def cache_tag(self) -> str:
+        """Suffix of a lookup-table cache name: '' for all cameras, else e.g. ``-cams01345``."""
+        return "" if self.is_full else "-cams" + "".join(str(i) for i in self.kept)
