@@ -10,6 +10,7 @@ import click
 from cli.errors import OneLineGroup, user_error
 from cli.build import _build
 from stitcher.build import Part
+from stitcher.camera_subset import CameraSubset
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
 from stitcher.errors import OneBevError
 from stitcher.geometry import Geometry
@@ -41,13 +42,13 @@ def main() -> None:
 def dataset(root: Path, out: Path, dataset: str | None, splits: str | None, workers: int | None, shard_size: int,
             limit: int | None, skip_bad: bool) -> None:
     """A release folder -> shards, panorama bytes copied unchanged (resumable like onebev-build)."""
-    def source(_: Geometry):  # the panoramas are already stitched: no rig, no table
+    def source(_: Geometry, __: CameraSubset):  # the panoramas are already stitched: no rig, no table
         from stitcher.sources.release import ReleaseSource
 
         return ReleaseSource(root, dataset)
 
-    _build(source, out=out, splits=splits, workers=workers, shard_size=shard_size, geometry=RELEASE_GEOMETRY,
-           codec=RELEASE_CODEC, quality=RELEASE_QUALITY, limit=limit, skip_bad=skip_bad, part=Part(),
+    _build(source, (), out=out, splits=splits, workers=workers, shard_size=shard_size, geometry=RELEASE_GEOMETRY,
+           cameras=None, codec=RELEASE_CODEC, quality=RELEASE_QUALITY, limit=limit, skip_bad=skip_bad, part=Part(),
            cache_dir=None, manifest_only=False)
 
 

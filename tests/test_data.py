@@ -23,6 +23,7 @@ from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.panorama import column_azimuth
 from stitcher.procedural_shards import write_procedural_shards
+from stitcher.shards import ShardWriter
 
 BEV = 200
 
