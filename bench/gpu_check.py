@@ -50,6 +50,7 @@ from onebev_model.model import OneBEV
 from onebev_model.scan import scan_backend, selective_scan_fn, selective_scan_reference
 from onebev_model.training import train
 from onebev_model.training_config import resolve
+from stitcher.atomic import write_text_atomic
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.procedural_shards import write_procedural_shards
 
@@ -366,9 +367,7 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "gpu_check.json"
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(json.dumps(results, indent=2) + "\n")
-    os.replace(temporary, path)
+    write_text_atomic(path, json.dumps(results, indent=2) + "\n")
 
     rows = table(results)
     widths = [max(len(row[i]) for row in rows) for i in range(2)]
