@@ -41,11 +41,9 @@ def _linear_combine(a_first, x_first, a_second, x_second):
 
 
 @triton.jit
-def _forward_kernel(
-    u_ptr, delta_ptr, A_ptr, B_ptr, C_ptr, y_ptr, h_entry_ptr,
-    dim, groups, length, n_chunks,
-    N: tl.constexpr, N_PAD: tl.constexpr, BLOCK_D: tl.constexpr, T: tl.constexpr,
-):
+def _program_block(A_ptr, dim, groups, length, n_chunks,
+                   N: tl.constexpr, N_PAD: tl.constexpr, BLOCK_D: tl.constexpr, T: tl.constexpr):
+    """This program's batch item, channels d, state and step indices, A block and row offsets (both kernels)."""
     batch = tl.program_id(0).to(tl.int64)
     first = tl.program_id(1) * BLOCK_D
     group = first // (dim // groups)
@@ -56,7 +54,18 @@ def _forward_kernel(
     A = tl.load(A_ptr + d[:, None] * N + n[None, :], mask=n_ok[None, :], other=0.0)
     rows = (batch * dim + d) * length  # (BLOCK_D,) offsets of the channels' rows in u, delta, y
     state_rows = (batch * groups + group) * N + n  # (N_PAD,) rows of B and C
-    entry_rows = (batch * dim + d) * n_chunks
+    entry_rows = (batch * dim + d) * n_chunks  # (BLOCK_D,) rows of the chunk-entry states
+    return batch, d, n, t, n_ok, A, rows, state_rows, entry_rows
+
+
+@triton.jit
+def _forward_kernel(
+    u_ptr, delta_ptr, A_ptr, B_ptr, C_ptr, y_ptr, h_entry_ptr,
+    dim, groups, length, n_chunks,
+    N: tl.constexpr, N_PAD: tl.constexpr, BLOCK_D: tl.constexpr, T: tl.constexpr,
+):
+    batch, d, n, t, n_ok, A, rows, state_rows, entry_rows = _program_block(A_ptr, dim, groups, length, n_chunks,
+                                                                            N, N_PAD, BLOCK_D, T)
     h = tl.zeros([BLOCK_D, N_PAD], dtype=h_entry_ptr.dtype.element_ty)
     for c in range(n_chunks):
         steps = c * T + t
@@ -84,17 +93,8 @@ def _backward_kernel(
     dim, groups, length, n_chunks,
     N: tl.constexpr, N_PAD: tl.constexpr, BLOCK_D: tl.constexpr, T: tl.constexpr,
 ):
-    batch = tl.program_id(0).to(tl.int64)
-    first = tl.program_id(1) * BLOCK_D
-    group = first // (dim // groups)
-    d = first + tl.arange(0, BLOCK_D)
-    n = tl.arange(0, N_PAD)
-    t = tl.arange(0, T)
-    n_ok = n < N
-    A = tl.load(A_ptr + d[:, None] * N + n[None, :], mask=n_ok[None, :], other=0.0)
-    rows = (batch * dim + d) * length
-    state_rows = (batch * groups + group) * N + n
-    entry_rows = (batch * dim + d) * n_chunks
+    batch, d, n, t, n_ok, A, rows, state_rows, entry_rows = _program_block(A_ptr, dim, groups, length, n_chunks,
+                                                                            N, N_PAD, BLOCK_D, T)
     # carry = a_s g_s of the chunk after the current one: the adjoint flowing into its last step.
     carry = tl.zeros([BLOCK_D, N_PAD], dtype=h_entry_ptr.dtype.element_ty)
     dA = tl.zeros([BLOCK_D, N_PAD], dtype=h_entry_ptr.dtype.element_ty)
