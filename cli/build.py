@@ -106,7 +106,7 @@ def nuscenes(root: Path, version: str, drivable_area: str, class_set: str, min_v
         click.echo(f"loading nuScenes {version} tables from {root} ...", err=True)
         return NuScenesSource(root, version, drivable_area=drivable_area, objects=objects)
 
-    _build(source, NUSCENES_CAMERAS, **common)
+    build_from_flags(source, NUSCENES_CAMERAS, **common)
 
 
 @main.command("deepaccident")
@@ -124,13 +124,13 @@ def deepaccident(root: Path, **common) -> None:
 
         return DeepAccidentSource(root, geometry=geometry, cameras=cameras)
 
-    _build(source, DEEPACCIDENT_CAMERAS, **common)
+    build_from_flags(source, DEEPACCIDENT_CAMERAS, **common)
 
 
-def _build(make_source: Callable[[Geometry, CameraSubset], DataSource], camera_names: tuple[str, ...], *, out: Path,
-           splits: str | None, workers: int | None, shard_size: int, geometry: str, cameras: str | None, codec: str,
-           quality: int, limit: int | None, skip_bad: bool, part: Part, cache_dir: Path | None, manifest_only: bool,
-           sphere_radius: str | None = None) -> None:
+def build_from_flags(make_source: Callable[[Geometry, CameraSubset], DataSource], camera_names: tuple[str, ...],
+                     *, out: Path, splits: str | None, workers: int | None, shard_size: int, geometry: str,
+                     cameras: str | None, codec: str, quality: int, limit: int | None, skip_bad: bool, part: Part,
+                     cache_dir: Path | None, manifest_only: bool, sphere_radius: str | None = None) -> None:
     """Plan, build this part and print the summary; every OneBevError becomes a one-line error.
 
     ``geometry`` and ``sphere_radius`` are the flags' text, resolved here into the one geometry object

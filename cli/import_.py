@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from cli.errors import OneLineGroup, user_error
-from cli.build import _build
+from cli.build import build_from_flags
 from stitcher.build import Part
 from stitcher.camera_subset import CameraSubset
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
@@ -47,7 +47,7 @@ def dataset(root: Path, out: Path, dataset: str | None, splits: str | None, work
 
         return ReleaseSource(root, dataset)
 
-    _build(source, (), out=out, splits=splits, workers=workers, shard_size=shard_size, geometry=RELEASE_GEOMETRY,
+    build_from_flags(source, (), out=out, splits=splits, workers=workers, shard_size=shard_size, geometry=RELEASE_GEOMETRY,
            cameras=None, codec=RELEASE_CODEC, quality=RELEASE_QUALITY, limit=limit, skip_bad=skip_bad, part=Part(),
            cache_dir=None, manifest_only=False)
 

@@ -24,7 +24,7 @@ from matplotlib.figure import Figure
 
 from stitcher.codec import decode_panorama
 from stitcher.errors import DataError
-from stitcher.preview import _save_png
+from stitcher.preview import save_png
 from stitcher.shards import ShardReader, manifest_shards, read_manifest
 
 # Datasets whose frames are paired by timestamp, not by frame_id.
@@ -225,4 +225,4 @@ def plot_psnr(comparison: Comparison, path: str | Path) -> None:
             ax.legend(loc="upper left")
     figure.suptitle(f"{comparison.dataset}: {comparison.b} against {comparison.a}", fontsize=9)
     figure.tight_layout()
-    _save_png(figure, path)
+    save_png(figure, path)

@@ -183,7 +183,7 @@ def _bev_figure(pano_bgr: np.ndarray | None, panels: list[tuple[str, np.ndarray]
     legend_left = layout.panel_left(len(panels) - 1) + _PANEL + 15
     fig.legend(handles=handles, loc="upper left", fontsize=10, frameon=False,
                bbox_to_anchor=(legend_left / layout.width, 1 - layout.panel_top / layout.height))
-    _save_png(fig, out_path)
+    save_png(fig, out_path)
 
 
 def _draw_panorama(ax: Axes, pano_bgr: np.ndarray, size: tuple[int, int]) -> None:
@@ -257,7 +257,7 @@ def ratio_chart(dataset: str, classes: Sequence[str], pixel_ratio: np.ndarray, p
                        Patch(facecolor="0.6", alpha=0.55, hatch="///", edgecolor="black",
                              label=f"presence ratio (>= {PRESENCE_MIN_PIXELS} pixels)")],
               loc="lower center", bbox_to_anchor=(0.5, 1.0), ncols=2, fontsize=9, frameon=False)
-    _save_png(fig, out_path)
+    save_png(fig, out_path)
 
 
 def _percent_text(value: float) -> str:
@@ -267,7 +267,7 @@ def _percent_text(value: float) -> str:
     return f"{value:.1f}" if value >= 0.1 else f"{value:.1g}"
 
 
-def _save_png(fig: Figure, out_path: str | Path) -> None:
+def save_png(fig: Figure, out_path: str | Path) -> None:
     """Render atomically (:func:`stitcher.atomic.write_atomic`): a killed run leaves no half PNG."""
     try:
         write_atomic(out_path, lambda temporary: fig.savefig(temporary, format="png", dpi=_DPI))
