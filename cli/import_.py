@@ -47,9 +47,9 @@ def dataset(root: Path, out: Path, dataset: str | None, splits: str | None, work
 
         return ReleaseSource(root, dataset)
 
-    build_from_flags(source, (), out=out, splits=splits, workers=workers, shard_size=shard_size, geometry=RELEASE_GEOMETRY,
-           cameras=None, codec=RELEASE_CODEC, quality=RELEASE_QUALITY, limit=limit, skip_bad=skip_bad, part=Part(),
-           cache_dir=None, manifest_only=False)
+    build_from_flags(source, (), out=out, splits=splits, workers=workers, shard_size=shard_size,
+                     geometry=RELEASE_GEOMETRY, cameras=None, codec=RELEASE_CODEC, quality=RELEASE_QUALITY,
+                     limit=limit, skip_bad=skip_bad, part=Part(), cache_dir=None, manifest_only=False)
 
 
 # Model preset -> (training preset, dataset, classes) of the authors' two trained networks.
