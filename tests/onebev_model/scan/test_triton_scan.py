@@ -1,0 +1,118 @@
+"""The Triton selective scan: its kernels on CPU under Triton's interpreter, and backend selection.
+
+TRITON_INTERPRET=1 has to be set before triton is imported, so the kernels run in one subprocess
+(`scan_triton_worker.py`) that computes every case's errors against the float64 sequential
+reference; the tests here judge those numbers. The selection tests run in this process and do not
+import triton.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import onebev_model.scan as scan
+from onebev_model.scan import scan_backend, selective_scan_fn
+from tests.onebev_model.scan.scan_triton_worker import CASES, CHUNKED_CASES
+from tests.support import make_inputs
+
+WORKER = Path(__file__).with_name("scan_triton_worker.py")
+FLOAT32_RTOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def interpreted(tmp_path_factory) -> dict:
+    """The worker's results: {case: {"y": rel. error, "du": ..., "<name>_finite": bool, "dtype": str}, ...}."""
+    out = tmp_path_factory.mktemp("triton") / "results.json"
+    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}
+    env.pop("ONEBEV_SCAN_BACKEND", None)
+    run = subprocess.run([sys.executable, str(WORKER), str(out)], env=env, capture_output=True, text=True,
+                         timeout=600)
+    if run.returncode != 0:
+        pytest.fail(f"{WORKER.name} failed ({run.returncode}):\n{run.stderr[-4000:]}")
+    return json.loads(out.read_text())["results"]
+
+
+def assert_within(errors: dict, rtol: float, names: set[str]) -> None:
+    measured = {k for k in errors if k != "dtype" and not k.endswith("_finite")}
+    assert measured == names
+    for name in names:
+        assert errors[f"{name}_finite"], f"{name} has non-finite values"
+        assert errors[name] <= rtol, f"{name}: relative error {errors[name]:.3g} > {rtol:g}"
+
+
+def gradient_names(extras: bool) -> set[str]:
+    return {"y", "du", "ddelta", "dA", "dB", "dC"} | ({"dD", "dz", "ddelta_bias"} if extras else set())
+
+
+@pytest.mark.parametrize("case", CASES, ids=[case.name for case in CASES])
+def test_float32_forward_and_gradients_match_float64_reference(interpreted: dict, case) -> None:
+    errors = interpreted[case.name]
+    assert errors["dtype"] == "float32"
+    assert_within(errors, FLOAT32_RTOL, gradient_names(case.extras))
+
+
+@pytest.mark.parametrize("name", list(CHUNKED_CASES))
+def test_default_chunk_matches_reference(interpreted: dict, name: str) -> None:
+    assert_within(interpreted[name], FLOAT32_RTOL, gradient_names(True))
+
+
+def test_float64_kernels_are_exact_to_rounding(interpreted: dict) -> None:
+    assert interpreted["float64"]["dtype"] == "float64"
+    assert_within(interpreted["float64"], 1e-12, gradient_names(True))
+
+
+def test_large_steps_stay_finite_and_accurate(interpreted: dict) -> None:
+    assert_within(interpreted["large_steps"], FLOAT32_RTOL, gradient_names(True))
+
+
+def test_bfloat16_inputs_return_bfloat16_computed_in_float32(interpreted: dict) -> None:
+    assert interpreted["bf16_dtype"] == "bfloat16"
+    assert interpreted["bf16_equals_float32_cast"]
+
+
+def test_tests_scan_agrees_with_the_interpreters_own(interpreted: dict) -> None:
+    """The worker's faster interpreter scan changes rounding only (log-depth vs sequential order)."""
+    assert interpreted["stock_interpreter_scan"] <= 1e-6
+
+
+def test_triton_on_cpu_without_interpreter_is_a_clear_error(monkeypatch) -> None:
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
+    inputs = {k: None if v is None else v.detach().float() for k, v in make_inputs(length=8).items()}
+    with pytest.raises(ValueError, match="TRITON_INTERPRET=1"):
+        selective_scan_fn(**inputs, backend="triton")
+
+
+def test_cuda_prefers_mamba_then_triton_then_torch(monkeypatch) -> None:
+    monkeypatch.delenv("ONEBEV_SCAN_BACKEND", raising=False)
+    assert scan._mamba_selective_scan() is None  # not installed here
+    assert scan_backend("cuda") == "triton"
+    assert scan_backend("cpu") == "numba"
+    monkeypatch.setattr(scan, "_mamba_selective_scan", lambda: object())
+    assert scan_backend("cuda") == "mamba_ssm"
+    monkeypatch.setattr(scan, "_mamba_selective_scan", lambda: None)
+    monkeypatch.setattr(scan, "_triton_installed", lambda: False)
+    assert scan_backend("cuda") == "torch"
+    with pytest.raises(ValueError, match="triton package"):
+        selective_scan_fn(**make_inputs(length=8), backend="triton")
+
+
+def test_environment_variable_forces_a_backend(monkeypatch) -> None:
+    inputs = make_inputs(length=30)
+    monkeypatch.setenv("ONEBEV_SCAN_BACKEND", "torch")
+    assert scan_backend("cpu") == scan_backend("cuda") == "torch"
+    forced = selective_scan_fn(**inputs, delta_softplus=True)
+    assert torch.equal(forced, selective_scan_fn(**inputs, delta_softplus=True, backend="torch"))
+    assert not torch.equal(forced, selective_scan_fn(**inputs, delta_softplus=True, backend="numba"))
+    monkeypatch.setenv("ONEBEV_SCAN_BACKEND", "triton")
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
+    with pytest.raises(ValueError, match="TRITON_INTERPRET"):
+        selective_scan_fn(**inputs)
+    monkeypatch.setenv("ONEBEV_SCAN_BACKEND", "fast")
+    with pytest.raises(ValueError, match="ONEBEV_SCAN_BACKEND='fast'"):
+        scan_backend("cpu")

@@ -1,0 +1,82 @@
+"""A checkpoint at work: predictions of image files and stored frames, the class check, the eval report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from onebev_model import OneBEV
+from onebev_model.data import ShardDataset
+from onebev_model.inference import evaluate_split, load_trained, predict_image_file, predict_stored_frame
+from onebev_model.training_config import resolve
+from stitcher.classes import NUSCENES_CLASSES
+from stitcher.errors import OneBevError
+from tests.support import write_toy_shards
+
+CPU = torch.device("cpu")
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory) -> Path:
+    return write_toy_shards(tmp_path_factory.mktemp("toy"), {"train": 2, "val": 3})
+
+
+def write_checkpoint(path: Path, classes: list[str], *, prior: bool = True) -> Path:
+    """A checkpoint in the layout training writes (without the label prior, as an imported one), of an
+    untrained `tiny` network at 32x512."""
+    cfg = resolve("tiny", {"input_size": "32x512"}).for_classes(len(classes))
+    torch.manual_seed(0)
+    model = OneBEV(cfg.model)
+    saved = {"model": model.state_dict(), "train_config": cfg.to_dict(), "classes": classes, "dataset": "nuscenes-360"}
+    if prior:
+        saved["label_prior"] = torch.rand(len(classes), *cfg.model.logits_size)
+    torch.save(saved, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    return load_trained(write_checkpoint(tmp_path_factory.mktemp("run") / "last.pt", list(NUSCENES_CLASSES)), CPU)
+
+
+def test_an_image_file_predicts_as_the_same_stored_frame(toy, trained, tmp_path):
+    stored = predict_stored_frame(trained, toy, "val", 2)
+    image, truth = ShardDataset.from_manifest(toy, "val", (32, 512)).frame(2)
+    assert np.array_equal(stored.truth, truth) and np.array_equal(stored.image, image)
+    assert stored.probabilities.shape == (len(NUSCENES_CLASSES), 200, 200)
+    assert stored.probabilities.min() >= 0 and stored.probabilities.max() <= 1
+    cv2.imwrite(str(tmp_path / "pano.png"), image)  # lossless: the same pixels as the stored frame
+    loose = predict_image_file(trained, tmp_path / "pano.png")
+    assert np.array_equal(loose.probabilities, stored.probabilities)
+    assert loose.truth is None and loose.range_m is None and stored.range_m == [-50, 50, -50, 50]
+    with pytest.raises(OneBevError, match="--index"):
+        predict_stored_frame(trained, toy, "val", 3)
+
+
+def test_data_with_other_classes_is_refused(toy, tmp_path):
+    other = load_trained(write_checkpoint(tmp_path / "other.pt", list(reversed(NUSCENES_CLASSES))), CPU)
+    with pytest.raises(OneBevError, match="trained on"):
+        evaluate_split(other, toy, "val")
+    with pytest.raises(OneBevError, match="trained on"):
+        predict_stored_frame(other, toy, "val", 0)
+
+
+def test_eval_report_holds_the_prior_only_when_asked(toy, trained):
+    plain = evaluate_split(trained, toy, "val", num_workers=0)
+    assert plain.prior is None and "prior" not in plain.to_dict() and plain.scores["frames"] == 3
+    with_prior = evaluate_split(trained, toy, "val", baseline=True, num_workers=0)
+    assert with_prior.scores == plain.scores
+    assert with_prior.to_dict()["prior"] == with_prior.prior and with_prior.prior != with_prior.scores
+    assert with_prior.to_dict()["checkpoint"] == str(trained.path) and with_prior.to_dict()["split"] == "val"
+    assert len(with_prior.table().splitlines()) == 4 and len(plain.table().splitlines()) == 3
+
+
+def test_the_baseline_needs_a_label_prior(toy, tmp_path):
+    imported = load_trained(write_checkpoint(tmp_path / "imported.pt", list(NUSCENES_CLASSES), prior=False), CPU)
+    assert imported.label_prior is None and evaluate_split(imported, toy, "val", num_workers=0).prior is None
+    with pytest.raises(OneBevError, match="--baseline"):
+        evaluate_split(imported, toy, "val", baseline=True)

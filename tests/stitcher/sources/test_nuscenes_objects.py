@@ -1,0 +1,112 @@
+"""Object channels of nuScenes-360 (``--classes map+objects``) against an independent rasterisation.
+
+The reference here never uses the module's own geometry: the devkit's ``Box`` gives each annotation's
+corners in global metres, shapely's point-in-polygon test says which cell centres they enclose, and
+the cell centres come from the lidar pose through DESIGN.md section 3 (cell ``[i, j]`` at lidar
+``(-50 + 0.5 i, -50 + 0.5 j)`` m).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pyquaternion import Quaternion
+
+from stitcher.classes import NUSCENES_OBJECT_CLASSES
+from stitcher.errors import DataError
+from stitcher.sources.nuscenes_objects import ObjectLabels, frame_boxes, object_class, rasterize_boxes
+from tests.support import LIDAR_XYZ, LIDAR_YAW_DEG, independent_mask, lidar_pose
+
+
+def annotation(category: str, pose: np.ndarray, lidar_xy, width: float, length: float, yaw_deg: float,
+               visibility: str = "4") -> dict:
+    """A sample_annotation record (devkit-loaded: with category_name) of a box placed in lidar metres.
+
+    ``yaw_deg`` is the box's heading relative to the lidar x-axis.
+    """
+    centre = pose @ np.array([lidar_xy[0], lidar_xy[1], -1.0, 1.0])
+    heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0])) + yaw_deg
+    return {"token": f"ann-{category}-{lidar_xy}", "category_name": category, "visibility_token": visibility,
+            "translation": centre[:3].tolist(), "size": [width, length, 1.7],
+            "rotation": list(Quaternion(axis=[0, 0, 1], degrees=heading).elements)}
+
+
+def assert_matches_independent(records: list[dict], pose: np.ndarray, min_visibility: int = 1) -> np.ndarray:
+    labels = rasterize_boxes(frame_boxes(records, ObjectLabels(min_visibility)), pose)
+    assert labels.shape == (2, 200, 200) and labels.dtype == np.uint8
+    kept = [r for r in records if int(r["visibility_token"]) >= min_visibility]
+    for c, prefix in enumerate(("vehicle.", "human.pedestrian.")):
+        expected, ambiguous = independent_mask(kept, pose, prefix)
+        differ = (labels[c] == 1) != expected
+        assert not (differ & ~ambiguous).any(), f"{NUSCENES_OBJECT_CLASSES[c]}: {np.argwhere(differ & ~ambiguous)[:5]}"
+    return labels
+
+
+def test_categories_follow_the_prefixes() -> None:
+    assert NUSCENES_OBJECT_CLASSES == ("vehicle", "pedestrian")
+    for category in ("vehicle.car", "vehicle.truck", "vehicle.bicycle", "vehicle.emergency.police"):
+        assert object_class(category) == 0
+    for category in ("human.pedestrian.adult", "human.pedestrian.police_officer"):
+        assert object_class(category) == 1
+    for category in ("animal", "movable_object.barrier", "static_object.bicycle_rack", "human"):
+        assert object_class(category) is None
+
+
+def test_truck_bicycle_pedestrian_and_animal_at_known_places() -> None:
+    pose = lidar_pose(LIDAR_XYZ[0], LIDAR_XYZ[1], LIDAR_YAW_DEG)
+    records = [
+        annotation("vehicle.truck", pose, (12.3, -7.1), 2.6, 10.2, 33.0),  # rotated truck, right and behind
+        annotation("vehicle.bicycle", pose, (-20.2, 15.4), 0.6, 1.7, 100.0),  # left and ahead
+        annotation("human.pedestrian.adult", pose, (3.1, 30.7), 0.7, 0.8, -60.0),
+        annotation("animal", pose, (-8.3, -25.6), 1.0, 1.6, 10.0),
+    ]
+    labels = assert_matches_independent(records, pose)
+    vehicle, pedestrian = labels
+    truck = vehicle[:, :100].nonzero()  # j < 100: behind
+    assert truck[0].min() > 100  # i > 100: to the right
+    assert abs(vehicle[:, :100].sum() * 0.25 - 2.6 * 10.2) < 4  # about its area, in 0.25 m^2 cells
+    assert vehicle[:100, 100:].sum() > 0  # the bicycle, left and ahead
+    assert pedestrian.sum() > 0 and pedestrian[:, :100].sum() == 0
+    # Nothing around the animal at (-8.3, -25.6) m: i ~ 83, j ~ 49
+    assert labels[:, 80:90, 40:60].sum() == 0
+
+
+def test_a_box_at_the_ego_position_lands_at_the_grid_centre() -> None:
+    pose = lidar_pose(-3.0, 7.0, -35.0)
+    car = annotation("vehicle.car", pose, (0.0, 0.0), 2.2, 4.2, 90.0)  # heading along lidar y: forward
+    vehicle = rasterize_boxes(frame_boxes([car], ObjectLabels()), pose)[0]
+    cells = np.argwhere(vehicle)
+    assert cells.mean(axis=0).tolist() == [100.0, 100.0]
+    # 2.2 m across (lidar x, axis i) and 4.2 m along (lidar y, axis j), 0.5 m cells, edges included.
+    assert np.ptp(cells[:, 0]) == 4 and np.ptp(cells[:, 1]) == 8
+
+
+def test_min_visibility_drops_less_visible_boxes() -> None:
+    pose = lidar_pose(*LIDAR_XYZ[:2], LIDAR_YAW_DEG)
+    records = [annotation("vehicle.car", pose, (5.3, 5.2), 1.9, 4.5, 0.0, visibility="1"),
+               annotation("vehicle.car", pose, (-10.3, 5.2), 1.9, 4.5, 0.0, visibility="2"),
+               annotation("human.pedestrian.child", pose, (0.3, -5.2), 0.5, 0.5, 0.0, visibility="3")]
+    assert len(frame_boxes(records, ObjectLabels(1))) == 3
+    assert len(frame_boxes(records, ObjectLabels(2))) == 2
+    assert len(frame_boxes(records, ObjectLabels(4))) == 0
+    assert_matches_independent(records, pose, min_visibility=2)
+    with pytest.raises(DataError, match="--min-visibility 5"):
+        ObjectLabels(5)
+    with pytest.raises(DataError, match="visibility_token"):
+        frame_boxes([{**records[0], "visibility_token": ""}], ObjectLabels())
+
+
+@settings(max_examples=30, deadline=None)
+@given(lidar=st.tuples(st.floats(-2e3, 2e3), st.floats(-2e3, 2e3), st.floats(-180, 180)),
+       boxes=st.lists(st.tuples(st.sampled_from(["vehicle.car", "vehicle.trailer", "human.pedestrian.adult",
+                                                 "animal"]),
+                                st.floats(-60, 60), st.floats(-60, 60), st.floats(0.2, 12), st.floats(0.2, 20),
+                                st.floats(-180, 180)), max_size=6))
+def test_footprints_equal_point_in_polygon_of_cell_centres(lidar, boxes) -> None:
+    pose = lidar_pose(*lidar)
+    records = [annotation(cat, pose, (x, y), w, length, yaw) for cat, x, y, w, length, yaw in boxes]
+    assert_matches_independent(records, pose)

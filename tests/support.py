@@ -1,0 +1,205 @@
+"""Builders and checks shared by several test modules (no test module imports another).
+
+Toy shard sets (the real shard format), hand-made nuScenes-360 shard sets, random selective-scan inputs,
+an independent box rasteriser for nuScenes objects, the one-line CLI failure check and the bounds within
+which our stitch reproduces the authors' panorama of the genuine frame (scene-0061).
+
+Reference bounds, measured (OpenCV 4.11, paper geometry): lossless (in memory or ``--codec png``) 53.0 dB
+PSNR with 738 of 5,760,000 pixels off by more than 5 grey levels in some channel; the default JPEG q95 path
+46.6 dB with 15,126 such pixels. The bounds sit just below, so a regression of a fraction of a dB fails.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import shapely
+import torch
+from nuscenes.utils.data_classes import Box
+from pyquaternion import Quaternion
+
+from stitcher.classes import NUSCENES_CLASSES
+from stitcher.panorama import column_azimuth
+from stitcher.procedural_shards import write_procedural_shards
+from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
+
+
+def assert_fails_naming(result, culprit: str, out: Path | None = None) -> None:
+    """A CLI run failed with one ``Error:`` line naming ``culprit`` and left no half-written output in ``out``."""
+    assert result.exit_code != 0
+    message = [line for line in result.output.splitlines() if line.startswith("Error:")]
+    assert len(message) == 1 and culprit in message[0], result.output
+    if out is not None:
+        assert not (out / "manifest.json").exists()
+        assert [p for p in out.rglob("*.h5*") if p.suffix != ".h5"] == []
+
+
+# codec -> (minimum PSNR in dB, most pixels with a channel off by more than 5 grey levels)
+BOUNDS = {"png": (52.0, 1_000), "jpeg": (46.0, 18_000)}
+
+
+def assert_reproduces_reference(ours: np.ndarray, reference: np.ndarray, codec: str) -> None:
+    """``ours`` (H, W, 3) matches the authors' panorama within the bounds measured for ``codec``."""
+    min_psnr, max_off = BOUNDS[codec]
+    assert ours.shape == reference.shape == (600, 9600, 3)
+    error = np.abs(ours.astype(np.int16) - reference.astype(np.int16))
+    psnr = 10 * np.log10(255.0**2 / max(np.mean(error.astype(np.float64) ** 2), 1e-12))
+    off = int((error > 5).any(axis=2).sum())
+    assert psnr >= min_psnr and off <= max_off, f"{codec}: {psnr:.2f} dB, {off} pixels off by more than 5"
+
+
+# Toy shard sets: every class a quadrant of the BEV and the matching quarter of the panorama.
+BEV = 200
+
+
+def bev_azimuth(size: int = BEV) -> np.ndarray:
+    """Azimuth in radians [0, 2 pi) of every BEV cell centre, clockwise from forward ([i, j] = [x, y])."""
+    centre = (size - 1) / 2
+    x, y = np.meshgrid(np.arange(size) - centre, np.arange(size) - centre, indexing="ij")
+    return np.mod(np.arctan2(x, y), 2 * np.pi)
+
+
+def toy_frame(rng: np.random.Generator, pano_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """One (H, W, 3) BGR panorama and its (6, 200, 200) uint8 label."""
+    height, width = pano_size
+    cell_quadrant = (bev_azimuth() // (np.pi / 2)).astype(int)
+    column_quadrant = (np.mod(column_azimuth(np.arange(width), width), 2 * np.pi) // (np.pi / 2)).astype(int)
+    pano = np.full((height, width, 3), 60, dtype=np.uint8)
+    bev = np.zeros((len(NUSCENES_CLASSES), BEV, BEV), dtype=np.uint8)
+    band = height // len(NUSCENES_CLASSES)
+    for c in range(len(NUSCENES_CLASSES)):
+        if rng.random() < 0.6:
+            quadrant = int(rng.integers(4))
+            bev[c] = cell_quadrant == quadrant
+            pano[c * band:(c + 1) * band, column_quadrant == quadrant] = (40 * c, 255, 200)
+    return pano, bev
+
+
+def write_toy_shards(out_dir: Path, frames: dict[str, int], pano_size: tuple[int, int] = (48, 768),
+                     shard_size: int = 4, seed: int = 0) -> Path:
+    """Write a complete shard folder (shards + manifest) of toy frames; returns ``out_dir``."""
+    return write_procedural_shards(out_dir, frames, dataset="nuscenes-360", classes=NUSCENES_CLASSES,
+                                   pano_size=pano_size, bev_size=(BEV, BEV), shard_frames=shard_size, seed=seed,
+                                   frame=lambda rng: toy_frame(rng, pano_size))
+
+
+# Hand-made nuScenes-360 shard sets.
+DATASET = "nuscenes-360"
+PANO = cv2.imencode(".jpg", np.full((8, 128, 3), 90, np.uint8))[1].tobytes()
+
+
+def write_shard_set(out: Path, frames: dict[str, list[np.ndarray]], *, shard_frames: int = 2,
+                    pano: bytes = PANO) -> Path:
+    """A nuScenes-360 shard set of the given (6, S, S) labels per split (one scene each), written by the
+    real shard writer, ``shard_frames`` frames per shard."""
+    splits = {}
+    for split, labels in frames.items():
+        shards = []
+        for index, start in enumerate(range(0, len(labels), shard_frames)):
+            rel = shard_relpath(split, index)
+            part = labels[start:start + shard_frames]
+            with ShardWriter(out / rel, dataset=DATASET, split=split, classes=NUSCENES_CLASSES,
+                             bev_size=part[0].shape[1:]) as writer:
+                for k, bev in enumerate(part, start=start):
+                    writer.append(pano=pano, bev=bev, frame_id=f"{split}-{k}", scene=f"{split}-scene",
+                                  timestamp=k)
+                shards.append({"file": rel, "frames": len(part), "sha256": writer.commit()})
+        splits[split] = {"frames": len(labels), "scenes": 1, "shards": shards}
+    side = frames[next(iter(frames))][0].shape[1]
+    write_manifest(out, make_manifest(
+        dataset=DATASET, classes=NUSCENES_CLASSES, splits=splits, skipped=[], source={"test": "hand-made"},
+        panorama={"height": 8, "width": 128, "codec": "jpeg", "quality": 95, "geometry": "paper"},
+        bev={"size": [side, side], "resolution_m": 100 / side, "range_m": [-50, 50, -50, 50]}))
+    return out
+
+
+# Random selective-scan inputs.
+ARG_NAMES = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+
+
+def make_inputs(
+    batch: int = 2,
+    dim: int = 6,
+    groups: int = 2,
+    n_state: int = 4,
+    length: int = 37,
+    *,
+    extras: bool = True,
+    softplus: bool = False,
+    delta_scale: float = 1.0,
+    dtype: torch.dtype = torch.float64,
+    seed: int = 0,
+) -> dict[str, torch.Tensor | None]:
+    """Random scan inputs requiring grad; A = -exp(A_logs) as in VMamba; extras = D, z and delta_bias.
+
+    Inside the scan's domain: delta + delta_bias is a step length >= 0 once through the optional softplus,
+    so for a scan without ``softplus`` both are drawn non-negative.
+    """
+    gen = torch.Generator().manual_seed(seed)
+
+    def rand(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=gen, dtype=torch.float64)
+
+    def step(*shape: int) -> torch.Tensor:
+        values = rand(*shape)
+        return values if softplus else values.abs()
+
+    tensors = {
+        "u": rand(batch, dim, length),
+        "delta": step(batch, dim, length) * delta_scale,
+        "A": -torch.exp(rand(dim, n_state)),
+        "B": rand(batch, groups, n_state, length),
+        "C": rand(batch, groups, n_state, length),
+        "D": rand(dim) if extras else None,
+        "z": rand(batch, dim, length) if extras else None,
+        "delta_bias": step(dim) if extras else None,
+    }
+    return {k: None if v is None else v.to(dtype).requires_grad_() for k, v in tensors.items()}
+
+
+def scan_and_grads(fn, inputs: dict, seed: int = 1, **kwargs) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Output and the gradients of <y, w> (w random) with respect to every given tensor."""
+    y = fn(**inputs, **kwargs)
+    weight = torch.randn(y.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64).to(y.dtype)
+    given_names = [k for k in ARG_NAMES if inputs[k] is not None]
+    grads = torch.autograd.grad(y, [inputs[k] for k in given_names], weight)
+    return y, dict(zip(given_names, grads))
+
+
+# The LIDAR_TOP pose of the genuine scene-0061 key frame (spec/datasets.md 2.1), rounded: lidar x yaw ~160 deg.
+LIDAR_XYZ = (411.3, 1180.9, 1.84)
+LIDAR_YAW_DEG = 159.9
+
+
+def lidar_pose(x: float, y: float, yaw_deg: float) -> np.ndarray:
+    """A level lidar -> global transform: x-axis at ``yaw_deg``, z up."""
+    pose = np.eye(4)
+    pose[:3, :3] = Quaternion(axis=[0, 0, 1], degrees=yaw_deg).rotation_matrix
+    pose[:3, 3] = (x, y, LIDAR_XYZ[2])
+    return pose
+
+
+def levelled(pose: np.ndarray) -> np.ndarray:
+    """The pose with roll and pitch dropped, its x-axis keeping its yaw: the BEV grid ignores the lidar's tilt."""
+    yaw = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+    return lidar_pose(pose[0, 3], pose[1, 3], yaw)
+
+
+def independent_mask(records: list[dict], pose: np.ndarray, prefix: str) -> tuple[np.ndarray, np.ndarray]:
+    """(cells whose centre lies in a footprint, cells whose centre is within 1e-6 m of an edge) of a class."""
+    i, j = np.meshgrid(np.arange(200), np.arange(200), indexing="ij")
+    local = np.stack([-50 + 0.5 * i, -50 + 0.5 * j, np.zeros_like(i, float), np.ones_like(i, float)], -1)
+    centres = (local.reshape(-1, 4) @ pose.T)[:, :2]
+    inside = np.zeros(len(centres), bool)
+    near_edge = np.zeros(len(centres), bool)
+    for record in records:
+        if not record["category_name"].startswith(prefix):
+            continue
+        corners = Box(record["translation"], record["size"], Quaternion(record["rotation"])).corners()
+        footprint = shapely.Polygon(corners[:2, [2, 3, 7, 6]].T)  # the four bottom corners, in order
+        inside |= shapely.contains_xy(footprint, centres[:, 0], centres[:, 1])
+        near_edge |= shapely.distance(footprint.exterior, shapely.points(centres)) < 1e-6
+    return inside.reshape(200, 200), near_edge.reshape(200, 200)
