@@ -1,8 +1,8 @@
 """Training and evaluation samples read from the HDF5 shards (DESIGN.md section 4).
 
 A :class:`ShardDataset` indexes frames from the manifest's per-shard frame counts, so building it
-opens no HDF5 file: each DataLoader worker opens the shards it touches itself, after the fork
-(h5py handles must not cross a fork). A sample is the panorama decoded by ``stitcher.codec``, resized to the
+opens no HDF5 file: each DataLoader worker opens the shards it touches itself (h5py handles never
+cross into a worker). :func:`shard_loader` starts the workers from a clean forkserver process. A sample is the panorama decoded by ``stitcher.codec``, resized to the
 network input with bilinear interpolation (as the reference pipeline does), converted to RGB, plus
 its BEV masks; :func:`collate` turns a list of samples into float tensors.
 
@@ -13,6 +13,7 @@ BEV masks are ``bev[c, i, j]`` with i the lidar x index (left to right) and j th
 from __future__ import annotations
 
 import bisect
+import multiprocessing
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from stitcher.codec import decode_panorama
 from stitcher.errors import DataError
@@ -92,6 +93,10 @@ class ShardDataset(Dataset):
         paths = manifest_shards(manifest, data_dir, split)
         frames = [entry["frames"] for entry in manifest["splits"][split]["shards"]]
         return cls(list(zip(paths, frames)), manifest["classes"], input_size, **options)
+
+    def __getstate__(self) -> dict[str, object]:
+        """What a worker receives: everything but the open HDF5 readers, which each process opens itself."""
+        return {**self.__dict__, "_readers": {}}
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch's augmentation draws (before the epoch's DataLoader iterator is made)."""
@@ -181,6 +186,23 @@ def collate(samples: Sequence[dict[str, object]]) -> dict[str, torch.Tensor]:
 def worker_init(_worker_id: int) -> None:
     """DataLoader worker set-up: one cv2 thread per worker, as workers already run in parallel."""
     cv2.setNumThreads(1)
+
+
+def shard_loader(dataset: Dataset, *, batch_size: int, num_workers: int, sampler: Sampler | None = None,
+                 pin_memory: bool = False) -> DataLoader:
+    """A DataLoader of collated shard samples whose workers are forked from a clean forkserver process.
+
+    A worker forked from the calling process inherits its thread pools (OpenCV's, OpenMP's) in whatever
+    state they were: once cv2 has run threaded in the caller, ``cv2.setNumThreads`` in such a worker
+    can wait forever on a condition variable no thread will signal. The forkserver, which preloads this
+    module, never ran any of that work, so its children start clean and still start fast.
+    """
+    context = None
+    if num_workers > 0:
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload([__name__])
+    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers, collate_fn=collate,
+                      worker_init_fn=worker_init, pin_memory=pin_memory, multiprocessing_context=context)
 
 
 def worker_error_message(error: Exception) -> str:

@@ -32,7 +32,7 @@ from onebev_model import OneBEV, load_pretrained_backbone
 from onebev_model.checkpointing import (
     capture_rng, checkpoint_config, copy_atomic, load_checkpoint, restore_rng, save_atomic,
 )
-from onebev_model.data import ShardDataset, collate, worker_error_message, worker_init
+from onebev_model.data import ShardDataset, shard_loader, worker_error_message
 from onebev_model.metrics import BevIoU
 from onebev_model.training_config import TrainConfig
 from stitcher.atomic import write_text_atomic
@@ -180,8 +180,7 @@ def evaluate(
         for buffer in model.buffers():
             dist.broadcast(buffer, src=0)
     frames = Subset(dataset, range(runtime.rank, len(dataset), runtime.world_size))
-    loader = DataLoader(frames, batch_size=batch_size, num_workers=num_workers, collate_fn=collate,
-                        worker_init_fn=worker_init, pin_memory=device.type == "cuda")
+    loader = shard_loader(frames, batch_size=batch_size, num_workers=num_workers, pin_memory=device.type == "cuda")
     num_classes = len(dataset.classes)
     scores, baseline = BevIoU(num_classes), BevIoU(num_classes)
     was_training = model.training
@@ -278,8 +277,8 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
     val_set = ShardDataset.from_manifest(data_dir, cfg.val_split, input_size) if cfg.eval_every else None
     sampler = DistributedSampler(train_set, num_replicas=runtime.world_size, rank=runtime.rank,
                                  shuffle=True, seed=cfg.seed)
-    loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                        collate_fn=collate, worker_init_fn=worker_init, pin_memory=device.type == "cuda")
+    loader = shard_loader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                          pin_memory=device.type == "cuda")
     if len(loader) == 0:
         raise DataError(f"{data_dir}: split {cfg.train_split!r} has no frames")
     accum_steps = cfg.accumulation(runtime.world_size)

@@ -7,6 +7,9 @@ the class, so the picture determines the label through the real panorama geometr
 
 from __future__ import annotations
 
+import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -15,9 +18,8 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from torch.utils.data import DataLoader
 
-from onebev_model.data import ShardDataset, circular_shift, collate, mirror, worker_error_message
+from onebev_model.data import ShardDataset, circular_shift, collate, mirror, shard_loader, worker_error_message
 from onebev_model.training import batches
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import DataError
@@ -65,11 +67,43 @@ def test_corrupt_shard_names_file_and_frame(tmp_path):
     dataset[0]  # the intact shard still reads
     with pytest.raises(DataError, match=r"shard-00001\.h5.*frame 0"):
         dataset[2]
-    loader = DataLoader(dataset, batch_size=1, num_workers=1, collate_fn=collate)
+    loader = shard_loader(dataset, batch_size=1, num_workers=1)
     with pytest.raises(DataError) as caught:
         list(batches(loader))
     message = str(caught.value)
     assert "\n" not in message and "shard-00001.h5" in message and "frame 0" in message
+
+
+def test_dataset_reaches_a_worker_without_its_open_readers(toy):
+    dataset = ShardDataset.from_manifest(toy, "train", (24, 384))
+    expected = dataset.bev(1)  # opens a reader in this process
+    copy = pickle.loads(pickle.dumps(dataset))
+    assert copy._readers == {} and dataset._readers
+    np.testing.assert_array_equal(copy.bev(1), expected)
+
+
+# Forking a process whose OpenCV pool has run leaves workers waiting forever (seen in about two of three
+# runs with a plain fork DataLoader); the script fails by timing out.
+THREADED_OPENCV_THEN_LOAD = """
+import sys
+import cv2, numpy as np
+from onebev_model.data import ShardDataset, shard_loader
+cv2.setNumThreads(2)
+image = np.zeros((2000, 4000, 3), np.uint8)
+for _ in range(20):
+    cv2.resize(image, (1000, 500))
+dataset = ShardDataset.from_manifest(sys.argv[1], "train", (24, 384))
+loader = shard_loader(dataset, batch_size=1, num_workers=2)
+print(loader.multiprocessing_context.get_start_method(), sum(len(b["index"]) for _ in range(3) for b in loader))
+"""
+
+
+def test_loader_workers_start_clean_after_opencv_ran_threaded(toy):
+    done = subprocess.run([sys.executable, "-c", THREADED_OPENCV_THEN_LOAD, str(toy)], capture_output=True,
+                          text=True, timeout=240)
+    assert done.returncode == 0, done.stderr
+    dataset = ShardDataset.from_manifest(toy, "train", (24, 384))
+    assert done.stdout.split() == ["forkserver", str(3 * len(dataset))]
 
 
 def test_truncated_jpeg_panorama_is_refused_naming_shard_and_frame(tmp_path):
