@@ -30,6 +30,7 @@ import numpy as np
 from stitcher import safe_pickle
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
 from stitcher.errors import BadFrameError, DataError
+from stitcher.h5deflate import deflate_layout, inflate
 from stitcher.inputs import read_bytes
 from stitcher.jpeg import read_jpeg_frame
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
@@ -188,10 +189,13 @@ class ReleaseSource(DataSource):
                 if stored.shape != expected or stored.dtype.kind not in "biu":
                     raise BadFrameError(frame.frame_id, f"{path}: labels are {stored.dtype} {stored.shape}, "
                                                         f"expected integers of shape {expected}")
-                labels = stored[()]
+                layout = deflate_layout(stored)
+                labels = stored[()] if layout is None else None
+            if layout is not None:  # the file is closed: zlib reads it, faster than HDF5's own filter
+                labels = inflate(path, layout)
         except FileNotFoundError:
             raise BadFrameError(frame.frame_id, f"{path}: missing label file") from None
-        except OSError as error:
+        except (OSError, ValueError) as error:
             raise BadFrameError(frame.frame_id, f"{path}: not a readable HDF5 file ({error})") from None
         # One pass: seen as unsigned, a negative value is huge, so the maximum alone tells 0/1 labels.
         if labels.dtype != np.bool_ and labels.view(f"u{labels.dtype.itemsize}").max(initial=0) > 1:

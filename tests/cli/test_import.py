@@ -130,7 +130,18 @@ def _not_binary(root: Path, split: str, stem: str) -> Path:
     return path
 
 
-@pytest.mark.parametrize("damage", [_truncate, _wrong_size, _no_labels, _misshapen, _not_binary])
+def _corrupt_chunk(root: Path, split: str, stem: str) -> Path:
+    """Zeroes in one stored label chunk: the zlib path (stitcher.h5deflate) finds no deflate stream."""
+    path = root / "bev" / f"{stem}.h5"
+    with h5py.File(path) as file:
+        info = file["labels"].id.get_chunk_info(1)
+    data = bytearray(path.read_bytes())
+    data[info.byte_offset:info.byte_offset + info.size] = bytes(info.size)
+    path.write_bytes(bytes(data))
+    return path
+
+
+@pytest.mark.parametrize("damage", [_truncate, _wrong_size, _no_labels, _misshapen, _not_binary, _corrupt_chunk])
 def test_a_bad_frame_fails_naming_its_file_or_is_skipped(broken_release, tmp_path, damage):
     _, root, stems = broken_release
     stem = stems["val"][1]
@@ -143,6 +154,25 @@ def test_a_bad_frame_fails_naming_its_file_or_is_skipped(broken_release, tmp_pat
     assert [item["frame_id"] for item in manifest["skipped"]] == [stem]
     assert culprit.name in manifest["skipped"][0]["reason"]
     assert [f[0] for f in frames_of(out, "val")] == [s for s in stems["val"] if s != stem]
+
+
+@pytest.mark.parametrize("options", [{}, {"compression": "gzip", "shuffle": True, "chunks": (1, 100, 100)}],
+                         ids=["contiguous", "shuffle"])
+def test_label_files_of_another_layout_import_the_same(broken_release, tmp_path, options):
+    """Labels h5py must read itself (not deflate-only chunks) import as the deflate-only ones do."""
+    _, root, stems = broken_release
+    for stem in stems["train"]:
+        path = root / "bev" / f"{stem}.h5"
+        with h5py.File(path) as file:
+            labels = file["labels"][()]
+        path.unlink()
+        with h5py.File(path, "w") as file:
+            file.create_dataset("labels", data=labels, **options)
+    out = tmp_path / "out"
+    assert run(root, out).exit_code == 0
+    for frame_id, *_, bev in frames_of(out, "train"):
+        with h5py.File(root / "bev" / f"{frame_id}.h5") as file:
+            assert np.array_equal(bev, file["labels"][()])
 
 
 def test_a_class_list_other_than_ours_is_refused(broken_release, tmp_path):
