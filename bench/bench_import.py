@@ -6,11 +6,16 @@ once before timing (a warm page cache, as a second pass over a local copy sees).
 1.2 MB like the real ones; labels are gzip-9 int64 (NuScenes-360, 6 classes) or int32 (DeepAccident-360,
 17 classes) h5 files, as the authors' tools write them.
 
-Columns: "ms/frame" is wall time per frame of that step alone on one thread; "x read" divides a
-row's ms/frame by the "read files" row of the same dataset. Import rows are whole runs of the
-pipeline: 1 worker in-process, shard size 256, "whole" from plan to manifest, "steady" between the
-first and the last finished frame (what a long import runs at); 2 workers, shard size 128 (so that
-both work), steady, ms/frame being wall time over all frames.
+Columns: "ms/frame" is wall time per frame of that step alone on one thread; "frames/s per worker" is
+1000 / ms/frame for one worker (for 2 workers: all frames over the wall time, halved); "x read" divides
+a row's ms/frame by the "read files" row of the same dataset; "x h5py" divides a run's frames/s per
+worker by the baseline run "import, 1 worker, steady, h5py labels" of the same dataset, measured just
+before it in this process: the same pipeline with the labels read by h5py's own filter pipeline instead
+of ``stitcher.h5deflate`` (as before that module). Import rows are whole runs of the pipeline: 1 worker
+in-process, shard size 256, "whole" from plan to manifest, "steady" between the first and the last
+finished frame (what a long import runs at); 2 workers, shard size 128 (so that both work), steady.
+"load" is the 1-minute load average when the row was measured (the machine may be shared: compare rows
+measured at a similar load).
 
     .venv/bin/python bench/bench_import.py [--quick]
 """
@@ -25,15 +30,18 @@ from collections.abc import Callable
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 from bench_build import one_thread, print_table, timed_build
+from benchlib import load_average
 
-from stitcher.sources.release import ReleaseSource
+from stitcher.sources.release import LABEL_DATASET, ReleaseSource
 from stitcher.synth.release import make_release, release_panorama
 
 TARGET_FPS = 200.0
 SHARD_SIZE = 256
-HEADER = ("dataset", "step or run (1 thread)", "frames", "ms/frame", "frames/s", "x read")
+HEADER = ("dataset", "step or run", "frames", "ms/frame", "frames/s per worker", "x read", "x h5py",
+          "load")
 
 
 def per_frame_ms(frames: list, step: Callable) -> float:
@@ -54,26 +62,55 @@ def decode_check(frame) -> None:
         cv2.imdecode(np.frombuffer(handle.read(), np.uint8), cv2.IMREAD_COLOR)
 
 
+def h5py_labels(path: str) -> np.ndarray:
+    """The labels read by h5py's own filter pipeline, checked and cast as the import does."""
+    with h5py.File(path, "r", locking=False) as file:
+        labels = file[LABEL_DATASET][()]
+    if labels.view(f"u{labels.dtype.itemsize}").max(initial=0) > 1:
+        raise ValueError(f"{path}: label values must be 0 or 1")
+    return labels.astype(np.uint8)
+
+
+class H5pyLabels(ReleaseSource):
+    """The baseline: the same release with its labels read by h5py (errors are not the importer's)."""
+
+    def labels(self, frame) -> np.ndarray:
+        return h5py_labels(frame.label_key.labels)
+
+
+def load() -> str:
+    return f"{os.getloadavg()[0]:.2f}"
+
+
 def dataset_rows(dataset: str, frames: int, panoramas: list[bytes], tmp: Path) -> list[tuple[str, ...]]:
     root = tmp / dataset
     make_release(root, dataset, {"train": frames}, panoramas=panoramas)
-    source = ReleaseSource(root, dataset)
+    source, baseline = ReleaseSource(root, dataset), H5pyLabels(root, dataset)
     planned = source.plan(("train",))["train"]
     rows = []
+
+    def row(name: str, frames: int, ms: float, workers: int = 1, base_fps: float | None = None) -> None:
+        fps = 1000 / ms / workers
+        rows.append((dataset, name, str(frames), f"{ms:.2f}", f"{fps:.0f}", f"{ms / floor:.1f}",
+                     f"{fps / base_fps:.2f}" if base_fps else "", load()))
+
     with one_thread():
         per_frame_ms(planned, read_files)  # warm the page cache
         floor = per_frame_ms(planned, read_files)
-        steps = [("read files", floor), ("panorama: read + header check", per_frame_ms(planned, source.panorama)),
-                 ("labels: read + check + uint8", per_frame_ms(planned, source.labels)),
-                 ("panorama: full decode (not done)", per_frame_ms(planned[:16], decode_check))]
-        rows += [(dataset, name, str(len(planned) if "decode" not in name else 16), f"{ms:.2f}", f"{1000 / ms:.0f}",
-                  f"{ms / floor:.1f}") for name, ms in steps]
+        row("read files", len(planned), floor)
+        row("panorama: read + header check", len(planned), per_frame_ms(planned, source.panorama))
+        row("labels: read + check + uint8 (zlib)", len(planned), per_frame_ms(planned, source.labels))
+        row("labels: read + check + uint8 (h5py)", len(planned), per_frame_ms(planned, baseline.labels))
+        row("panorama: full decode (not done)", 16, per_frame_ms(planned[:16], decode_check))
+        base = timed_build(baseline, tmp / f"{dataset}-0", tmp / "cache", workers=1, shard_size=SHARD_SIZE)
+        row("import, 1 worker, steady, h5py labels", base["frames"], 1000 / base["steady_fps"],
+            base_fps=base["steady_fps"])
         single = timed_build(source, tmp / f"{dataset}-1", tmp / "cache", workers=1, shard_size=SHARD_SIZE)
+        row("import, 1 worker, whole", single["frames"], 1000 / single["fps"], base_fps=base["steady_fps"])
+        row("import, 1 worker, steady", single["frames"], 1000 / single["steady_fps"], base_fps=base["steady_fps"])
     pool = timed_build(source, tmp / f"{dataset}-2", tmp / "cache", workers=2, shard_size=SHARD_SIZE // 2)
-    for label, fps, frames in (("import, 1 worker, whole", single["fps"], single["frames"]),
-                               ("import, 1 worker, steady", single["steady_fps"], single["frames"]),
-                               ("import, 2 workers, steady", pool["steady_fps"], pool["frames"])):
-        rows.append((dataset, label, str(frames), f"{1000 / fps:.2f}", f"{fps:.0f}", f"{1000 / fps / floor:.1f}"))
+    row("import, 2 workers, steady", pool["frames"], 1000 / pool["steady_fps"], workers=2,
+        base_fps=base["steady_fps"])
     return rows
 
 
@@ -82,7 +119,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="128 frames per dataset instead of 768")
     args = parser.parse_args()
     frames = 128 if args.quick else 768
-    print(f"load average at start: {os.getloadavg()[0]:.2f} (1 min), {os.cpu_count()} cores")
+    print(f"{load_average('start')} (1, 5, 15 min), {os.cpu_count()} cores")
     rng = np.random.default_rng(0)
     panoramas = [release_panorama(rng) for _ in range(4)]
     rows = []
@@ -92,7 +129,7 @@ def main() -> None:
     print(f"panorama JPEG: {np.mean([len(p) for p in panoramas]) / 1e6:.2f} MB")
     print_table(HEADER, rows)
     print(f"target: >= {TARGET_FPS:.0f} frames/s per worker (import, steady)")
-    print(f"load average at end: {os.getloadavg()[0]:.2f} (1 min)")
+    print(load_average("end"))
 
 
 if __name__ == "__main__":
