@@ -39,11 +39,11 @@ def deflate_layout(dataset: h5py.Dataset) -> DeflateLayout | None:
     plist = dataset.id.get_create_plist()
     if dataset.chunks is None or plist.get_nfilters() != 1 or plist.get_filter(0)[0] != h5py.h5z.FILTER_DEFLATE:
         return None
-    if dataset.dtype.kind not in "biuf" or dataset.dtype.subdtype is not None:
+    iterate = getattr(dataset.id, "chunk_iter", None)  # HDF5 >= 1.14; an older one reads through h5py
+    if iterate is None or dataset.dtype.kind not in "iuf" or dataset.dtype.subdtype is not None:
         return None
     chunks: list[tuple[tuple[int, ...], int, int, int]] = []
-    dataset.id.chunk_iter(lambda info: chunks.append(
-        (tuple(info.chunk_offset), info.byte_offset, info.size, info.filter_mask)))
+    iterate(lambda info: chunks.append((tuple(info.chunk_offset), info.byte_offset, info.size, info.filter_mask)))
     expected = math.prod(math.ceil(n / c) for n, c in zip(dataset.shape, dataset.chunks))
     if len(chunks) != expected:  # an unwritten chunk reads as the fill value: h5py knows it, the index does not
         return None

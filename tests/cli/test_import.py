@@ -158,8 +158,9 @@ def test_a_bad_frame_fails_naming_its_file_or_is_skipped(broken_release, tmp_pat
 
 @pytest.mark.parametrize("options", [{}, {"compression": "gzip", "shuffle": True, "chunks": (1, 100, 100)}],
                          ids=["contiguous", "shuffle"])
-def test_label_files_of_another_layout_import_the_same(broken_release, tmp_path, options):
-    """Labels h5py must read itself (not deflate-only chunks) import as the deflate-only ones do."""
+def test_label_files_of_another_layout_import_the_same(release, broken_release, tmp_path, options):
+    """Labels h5py must read itself (not deflate-only chunks) give the shards, to the byte, that the
+    authors' deflate-only files give through stitcher.h5deflate."""
     _, root, stems = broken_release
     for stem in stems["train"]:
         path = root / "bev" / f"{stem}.h5"
@@ -168,9 +169,12 @@ def test_label_files_of_another_layout_import_the_same(broken_release, tmp_path,
         path.unlink()
         with h5py.File(path, "w") as file:
             file.create_dataset("labels", data=labels, **options)
-    out = tmp_path / "out"
-    assert run(root, out).exit_code == 0
-    for frame_id, *_, bev in frames_of(out, "train"):
+    shards = []
+    for source, out in ((root, tmp_path / "other"), (release[1], tmp_path / "authors")):
+        assert run(source, out).exit_code == 0
+        shards.append([shard["sha256"] for shard in read_manifest(out)["splits"]["train"]["shards"]])
+    assert shards[0] == shards[1] and len(shards[0]) == 2
+    for frame_id, *_, bev in frames_of(tmp_path / "other", "train"):
         with h5py.File(root / "bev" / f"{frame_id}.h5") as file:
             assert np.array_equal(bev, file["labels"][()])
 
