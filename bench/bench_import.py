@@ -14,8 +14,10 @@ before it in this process: the same pipeline with the labels read by h5py's own 
 of ``stitcher.h5deflate`` (as before that module). Import rows are whole runs of the pipeline: 1 worker
 in-process, shard size 256, "whole" from plan to manifest, "steady" between the first and the last
 finished frame (what a long import runs at); 2 workers, shard size 128 (so that both work), steady.
-"load" is the 1-minute load average when the row was measured (the machine may be shared: compare rows
-measured at a similar load).
+"CPU ms/frame" is this process's CPU time per frame of a steady 1-worker run (in-process, one thread):
+what other jobs on a shared machine inflate less than wall time; 1000 / it is about the frames/s one
+worker reaches on a core of its own. "load" is the 1-minute load average when the row was measured
+(compare rows measured at a similar load).
 
     .venv/bin/python bench/bench_import.py [--quick]
 """
@@ -40,7 +42,7 @@ from stitcher.synth.release import make_release, release_panorama
 
 TARGET_FPS = 200.0
 SHARD_SIZE = 256
-HEADER = ("dataset", "step or run", "frames", "ms/frame", "frames/s per worker", "x read", "x h5py",
+HEADER = ("dataset", "step or run", "frames", "ms/frame", "frames/s per worker", "x read", "x h5py", "CPU ms/frame",
           "load")
 
 
@@ -89,10 +91,11 @@ def dataset_rows(dataset: str, frames: int, panoramas: list[bytes], tmp: Path) -
     planned = source.plan(("train",))["train"]
     rows = []
 
-    def row(name: str, frames: int, ms: float, workers: int = 1, base_fps: float | None = None) -> None:
+    def row(name: str, frames: int, ms: float, workers: int = 1, base_fps: float | None = None,
+            cpu_ms: float | None = None) -> None:
         fps = 1000 / ms / workers
         rows.append((dataset, name, str(frames), f"{ms:.2f}", f"{fps:.0f}", f"{ms / floor:.1f}",
-                     f"{fps / base_fps:.2f}" if base_fps else "", load()))
+                     f"{fps / base_fps:.2f}" if base_fps else "", f"{cpu_ms:.2f}" if cpu_ms else "", load()))
 
     with one_thread():
         per_frame_ms(planned, read_files)  # warm the page cache
@@ -104,10 +107,11 @@ def dataset_rows(dataset: str, frames: int, panoramas: list[bytes], tmp: Path) -
         row("panorama: full decode (not done)", 16, per_frame_ms(planned[:16], decode_check))
         base = timed_build(baseline, tmp / f"{dataset}-0", tmp / "cache", workers=1, shard_size=SHARD_SIZE)
         row("import, 1 worker, steady, h5py labels", base["frames"], 1000 / base["steady_fps"],
-            base_fps=base["steady_fps"])
+            base_fps=base["steady_fps"], cpu_ms=base["steady_cpu_ms"])
         single = timed_build(source, tmp / f"{dataset}-1", tmp / "cache", workers=1, shard_size=SHARD_SIZE)
         row("import, 1 worker, whole", single["frames"], 1000 / single["fps"], base_fps=base["steady_fps"])
-        row("import, 1 worker, steady", single["frames"], 1000 / single["steady_fps"], base_fps=base["steady_fps"])
+        row("import, 1 worker, steady", single["frames"], 1000 / single["steady_fps"], base_fps=base["steady_fps"],
+            cpu_ms=single["steady_cpu_ms"])
     pool = timed_build(source, tmp / f"{dataset}-2", tmp / "cache", workers=2, shard_size=SHARD_SIZE // 2)
     row("import, 2 workers, steady", pool["frames"], 1000 / pool["steady_fps"], workers=2,
         base_fps=base["steady_fps"])
