@@ -1,9 +1,11 @@
 """What the benchmarks share: the genuine test frame, the independent stitch floor, the load-average lines.
 
 The floor is what stitching a frame cannot avoid, written with OpenCV alone (none of the library's stitch
-code): 6x ``cv2.imdecode``, one ``cv2.remap`` per camera segment (the columns a camera covers) with prebuilt
-maps of the fastest map type OpenCV offers (fixed-point ``CV_16SC2`` or float ``CV_32FC1``, whichever
-measures faster here), no blending, and one ``cv2.imencode`` at JPEG quality 95.
+code): 6x ``cv2.imdecode``, one ``cv2.remap`` per camera window (a run of panorama columns the camera
+covers, as the lookup table's segments of that camera span them) with prebuilt maps of the fastest map
+type OpenCV offers (fixed-point ``CV_16SC2`` or float ``CV_32FC1``, whichever measures faster here, in CPU
+time after a warm-up), written straight into one panorama buffer reused from frame to frame, no blending,
+and one ``cv2.imencode`` at JPEG quality 95.
 """
 
 from __future__ import annotations
@@ -45,23 +47,60 @@ def timed(function, *args):
     return result, (time.perf_counter() - start) * 1e3
 
 
-class StitchFloor:
-    """The independent floor for the sampling of ``table``: prebuilt OpenCV maps, one remap per segment."""
+def cpu_ms(function, *args) -> float:
+    """CPU milliseconds of this process spent in one call."""
+    start = time.process_time()
+    function(*args)
+    return (time.process_time() - start) * 1e3
 
-    def __init__(self, table: LookupTable, jpegs: list[bytes], trials: int = 3):
-        self.pano_size = table.pano_size
-        self.windows, fixed, floats = [], [], []
-        for seg in table.segments:
-            span = slice(seg[SEG_OFFSET], seg[SEG_OFFSET] + seg[SEG_HEIGHT] * seg[SEG_WIDTH])
-            shape = (int(seg[SEG_HEIGHT]), int(seg[SEG_WIDTH]))
-            m1, m2 = table.map1[span].reshape(*shape, 2), table.map2[span].reshape(shape)
-            self.windows.append((int(seg[SEG_CAMERA]), slice(seg[SEG_ROW], seg[SEG_ROW] + shape[0]),
-                                 slice(seg[SEG_COL], seg[SEG_COL] + shape[1])))
-            fixed.append(cv2.convertMaps(m1, m2, cv2.CV_16SC2))
-            floats.append(cv2.convertMaps(m1, m2, cv2.CV_32FC1))
+
+def camera_windows(table: LookupTable) -> list[tuple[int, slice, slice, np.ndarray, np.ndarray]]:
+    """(camera, rows, columns, map1, map2) of each run of columns a camera's segments cover.
+
+    However the table cuts a camera's samples into segments, a window is the bounding rectangle of one
+    contiguous column run of them, with the segments' fixed-point maps pasted in (0 elsewhere), so the
+    floor samples what the table does in the fewest remap calls.
+    """
+    windows = []
+    for camera in np.unique(table.segments[:, SEG_CAMERA]):
+        own = table.segments[table.segments[:, SEG_CAMERA] == camera]
+        own = own[np.argsort(own[:, SEG_COL], kind="stable")]
+        groups: list[list[np.ndarray]] = []
+        for seg in own:
+            if groups and seg[SEG_COL] <= max(s[SEG_COL] + s[SEG_WIDTH] for s in groups[-1]):
+                groups[-1].append(seg)
+            else:
+                groups.append([seg])
+        for group in groups:
+            row0, col0 = min(s[SEG_ROW] for s in group), min(s[SEG_COL] for s in group)
+            row1 = max(s[SEG_ROW] + s[SEG_HEIGHT] for s in group)
+            col1 = max(s[SEG_COL] + s[SEG_WIDTH] for s in group)
+            map1 = np.zeros((row1 - row0, col1 - col0, 2), dtype=np.int16)
+            map2 = np.zeros((row1 - row0, col1 - col0), dtype=np.uint16)
+            for _, row, col, height, width, offset in group:
+                span = slice(offset, offset + height * width)
+                rows, cols = slice(row - row0, row - row0 + height), slice(col - col0, col - col0 + width)
+                map1[rows, cols] = table.map1[span].reshape(height, width, 2)
+                map2[rows, cols] = table.map2[span].reshape(height, width)
+            windows.append((int(camera), slice(int(row0), int(row1)), slice(int(col0), int(col1)), map1, map2))
+    return windows
+
+
+class StitchFloor:
+    """The independent floor for the sampling of ``table``: prebuilt OpenCV maps, one remap per camera window."""
+
+    def __init__(self, table: LookupTable, jpegs: list[bytes], trials: int = 5):
+        self.pano = np.zeros((*table.pano_size, 3), dtype=np.uint8)
+        windows = camera_windows(table)
+        self.windows = [(camera, rows, cols) for camera, rows, cols, _, _ in windows]
+        self.samples = sum(map1.shape[0] * map1.shape[1] for *_, map1, _ in windows)
+        fixed = [cv2.convertMaps(map1, map2, cv2.CV_16SC2) for *_, map1, map2 in windows]
+        floats = [cv2.convertMaps(map1, map2, cv2.CV_32FC1) for *_, map1, map2 in windows]
         images = self._decode(jpegs)
-        speed = {name: min(timed(self._remap, images, maps)[1] for _ in range(trials))
-                 for name, maps in (("CV_16SC2", fixed), ("CV_32FC1", floats))}
+        speed = {}
+        for name, maps in (("CV_16SC2", fixed), ("CV_32FC1", floats)):
+            self._remap(images, maps)  # warm-up: first touches of the maps
+            speed[name] = min(cpu_ms(self._remap, images, maps) for _ in range(trials))
         self.map_type = min(speed, key=speed.get)
         self.maps = fixed if self.map_type == "CV_16SC2" else floats
 
@@ -70,10 +109,9 @@ class StitchFloor:
         return [cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) for data in jpegs]
 
     def _remap(self, images: list[np.ndarray], maps) -> np.ndarray:
-        pano = np.zeros((*self.pano_size, 3), dtype=np.uint8)
         for (camera, rows, cols), (map_a, map_b) in zip(self.windows, maps):
-            pano[rows, cols] = cv2.remap(images[camera], map_a, map_b, cv2.INTER_LINEAR)
-        return pano
+            cv2.remap(images[camera], map_a, map_b, cv2.INTER_LINEAR, dst=self.pano[rows, cols])
+        return self.pano
 
     def frame(self, jpegs: list[bytes]) -> dict[str, float]:
         """One frame at the floor: milliseconds of decode, remap, encode and their total."""

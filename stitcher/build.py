@@ -13,8 +13,9 @@ Stages, all driven by :func:`prepare_build` then :func:`run_build`:
    by atomic rename, and receipts are written after the rename, so a killed build never leaves
    anything that passes this check half-written.
 4. Each distinct rig's lookup table is built or loaded once (so workers never race to build one),
-   then workers build whole shards (decode x6 -> stitch -> encode -> label per frame), report each
-   frame to the parent for progress, commit the shard and write its receipt. Several workers are
+   then workers build whole shards (decode x6 -> stitch -> encode -> label per frame, with a reader
+   thread fetching the next frames' files and a writer thread appending the previous frame), report
+   each frame to the parent for progress, commit the shard and write its receipt. Several workers are
    processes forked from a fork server that imported the libraries once (no fork of a parent
    holding threads or the dataset tables); one worker runs in-process.
 5. Whichever run finds every planned shard complete writes ``manifest.json`` from the receipts.
@@ -28,8 +29,9 @@ import multiprocessing
 import os
 import queue
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,9 +43,10 @@ import numpy as np
 from stitcher.atomic import stale_temporaries, write_text_atomic
 from stitcher.camera import Rig
 from stitcher.camera_subset import CameraSubset
-from stitcher.codec import CODECS, decode_image, encode_panorama
+from stitcher.codec import CODECS, decode_image_bytes, encode_panorama
 from stitcher.errors import DataError, OneBevError
 from stitcher.geometry import Geometry, PaperGeometry
+from stitcher.inputs import read_bytes
 from stitcher.lut import get_lookup_table
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
 from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
@@ -52,6 +55,7 @@ from stitcher.sources.base import DataSource, FrameRef
 STATE_DIR = ".build"
 PLAN_FILE = "plan.json"
 RECEIPT_DIR = "done"
+_READ_AHEAD = 2  # frames whose files are read while an earlier one is computed
 
 Progress = Callable[[int, int], None]
 """Progress callback: (frames built, frames skipped) since the previous call."""
@@ -292,27 +296,51 @@ class _Aborted(Exception):
     """Another shard failed: stop this one (its writer removes the temporary file)."""
 
 
+FrameInput = bytes | list[bytes | None]
+"""What a frame's pixels need from disk: a source's encoded panorama, or the six image files' bytes
+(None for a dropped camera)."""
+
+
 @dataclass
 class _Worker:
-    """Per-process state: set once per worker by :func:`_init_worker`, or in-process for one worker."""
+    """Per-process state: set once per worker by :func:`_init_worker`, or in-process for one worker.
+
+    Each shard runs as three overlapping stages: a reader thread fetches the next frames' files, this
+    thread decodes, stitches, encodes and labels, and a writer thread appends the previous frame to the
+    shard. File I/O and the OpenCV calls release the GIL; the compute stays on this one thread, so a
+    worker keeps to about one core.
+    """
 
     source: DataSource
     out_dir: Path
     options: BuildOptions
     report: Progress | None = None
     aborted: Callable[[], bool] | None = None
+    _panorama: np.ndarray | None = field(default=None, init=False, repr=False)  # reused frame to frame
 
-    def frame(self, frame: FrameRef) -> tuple[bytes, np.ndarray]:
-        """One frame's encoded panorama (stitched here unless the source has it encoded) and BEV label."""
+    def read(self, frame: FrameRef) -> FrameInput:
+        """The frame's files (run on the reader thread). Raises DataError naming a missing file."""
         pano = self.source.panorama(frame)
-        if pano is None:
-            kept = self.options.cameras
-            # A dropped camera's image is never read.
-            images = [decode_image(path) if kept is None or kept.keeps(index) else None
-                      for index, path in enumerate(frame.image_paths)]
+        if pano is not None:
+            return pano
+        kept = self.options.cameras
+        # A dropped camera's image is never read.
+        return [read_bytes(path, "image") if kept is None or kept.keeps(index) else None
+                for index, path in enumerate(frame.image_paths)]
+
+    def frame(self, frame: FrameRef, data: FrameInput) -> tuple[bytes, np.ndarray]:
+        """One frame's encoded panorama (stitched here unless the source has it encoded) and BEV label."""
+        if isinstance(data, bytes):
+            pano = data
+        else:
+            images = [None if image is None else decode_image_bytes(image, path)
+                      for image, path in zip(data, frame.image_paths)]
             table = get_lookup_table(frame.rig, self.options.geometry, cache_dir=self.options.cache_dir,
-                                     cameras=kept)
-            pano = encode_panorama(table.stitch(images), self.options.codec, self.options.quality)
+                                     cameras=self.options.cameras)
+            if self._panorama is None or self._panorama.shape[:2] != table.pano_size:
+                self._panorama = np.empty((*table.pano_size, 3), dtype=np.uint8)
+            pano = encode_panorama(table.stitch(images, out=self._panorama), self.options.codec,
+                                   self.options.quality)
         return pano, self.source.labels(frame)
 
     def shard(self, shard: ShardPlan) -> Receipt:
@@ -321,23 +349,34 @@ class _Worker:
         scenes: list[str] = []
         path = self.out_dir / shard.relpath
         with ShardWriter(path, dataset=self.source.dataset, split=shard.split,
-                         classes=list(self.source.classes)) as writer:
-            for frame in shard.frames:
+                         classes=list(self.source.classes)) as writer, \
+                ThreadPoolExecutor(1, thread_name_prefix="onebev-read") as reader, \
+                ThreadPoolExecutor(1, thread_name_prefix="onebev-write") as appender:
+            # Leaving the block waits for both threads before the writer closes (or removes) the file.
+            reads = deque(reader.submit(self.read, frame) for frame in shard.frames[:_READ_AHEAD])
+            appended: Future | None = None
+            for position, frame in enumerate(shard.frames):
+                if position + _READ_AHEAD < len(shard.frames):
+                    reads.append(reader.submit(self.read, shard.frames[position + _READ_AHEAD]))
                 if self.aborted is not None and self.aborted():
                     raise _Aborted
                 try:
-                    pano, bev = self.frame(frame)
+                    pano, bev = self.frame(frame, reads.popleft().result())
                 except DataError as error:  # a missing/corrupt image or label of this frame
                     if not self.options.skip_bad:
                         raise DataError(str(error)) from None  # plain DataError: picklable across processes
                     skipped.append({"frame_id": frame.frame_id, "reason": str(error)})
                     self._report(0, 1)
                     continue
-                writer.append(pano=pano, bev=bev, frame_id=frame.frame_id, scene=frame.scene,
-                              timestamp=frame.timestamp)
+                if appended is not None:
+                    appended.result()  # the previous frame is in the shard (or its error is raised here)
+                appended = appender.submit(writer.append, pano=pano, bev=bev, frame_id=frame.frame_id,
+                                           scene=frame.scene, timestamp=frame.timestamp)
                 if not scenes or scenes[-1] != frame.scene:
                     scenes.append(frame.scene)
                 self._report(1, 0)
+            if appended is not None:
+                appended.result()
             sha256 = writer.commit()
         receipt = Receipt(file=shard.relpath, fingerprint=shard.fingerprint,
                           frames=len(shard.frames) - len(skipped), size=path.stat().st_size,

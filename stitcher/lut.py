@@ -21,6 +21,7 @@ import zipfile
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -34,16 +35,16 @@ from stitcher.errors import CalibrationError, DataError
 from stitcher.geometry import Geometry
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, CameraSampling
 from stitcher.remap import (
-    BILINEAR, SUBPIXEL, WEIGHT_ONE, apply_border_rule, blend_rows, gather_blend_rows,
+    BILINEAR, SEG_HEIGHT, SEG_WIDTH, SUBPIXEL, WEIGHT_ONE, apply_border_rule, blend_columns, gather_blend_rows,
     remap_segments,
 )
 
 KERNELS = ("cv2", "numba")
-TABLE_FORMAT = 1  # bump when the stored arrays or their meaning change: old cache files are ignored
+TABLE_FORMAT = 2  # bump when the stored arrays or their meaning change: old cache files are ignored
 COARSE_STEP = 8  # columns between the samples that locate each camera's footprint
 MEMORY_CACHE_SIZE = 2  # tables kept per process (~60 MB each at 600 x 9600)
-_NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "coverage", "boxes",
-               "border_pixels", "border_starts", "border_cameras", "border_x", "border_y",
+_NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "direct", "blend_columns",
+               "coverage", "boxes", "border_pixels", "border_starts", "border_cameras", "border_x", "border_y",
                "border_weights")
 
 
@@ -56,6 +57,10 @@ class LookupTable:
         segments: (n, 6) int64 rows of camera, first row, first column, rows, columns, offset.
         map1, map2: flat cv2 fixed-point sampling maps of all segments ((total, 2) int16, (total,) uint16).
         weights: (total,) uint16 normalised blend weights, WEIGHT_ONE = 1.
+        direct: (n,) bool, True for a segment remapped straight into the panorama (full height, every
+            weight WEIGHT_ONE, no other segment's samples in its columns); the others are blended and
+            come first in the flat arrays.
+        blend_columns: (m, 2) int64 [start, stop) runs of the panorama columns no direct segment owns.
         coverage: (H, W) uint8 number of cameras that contribute to each panorama pixel.
         boxes: (6, 4) int32 source pixels taps may read (x_lo, y_lo, x_hi, y_hi), the border rule.
         border_*: pixels recomputed by the border rule (flat pixel index; entry ranges; camera, float
@@ -68,6 +73,8 @@ class LookupTable:
     map1: np.ndarray
     map2: np.ndarray
     weights: np.ndarray
+    direct: np.ndarray
+    blend_columns: np.ndarray
     coverage: np.ndarray
     boxes: np.ndarray
     border_pixels: np.ndarray
@@ -87,20 +94,51 @@ class LookupTable:
         """Number of bilinear samples per frame in the fast pass (all segments)."""
         return len(self.map2)
 
-    def stitch(self, images: Sequence[np.ndarray | None], kernel: str = "cv2") -> np.ndarray:
+    def __post_init__(self) -> None:
+        # Per-thread sample buffer of the blend segments, allocated on the first stitch and reused.
+        object.__setattr__(self, "_scratch", threading.local())
+
+    @cached_property
+    def _direct_segments(self) -> np.ndarray:
+        return self.segments[self.direct]
+
+    @cached_property
+    def _blend_segments(self) -> np.ndarray:
+        return self.segments[~self.direct]
+
+    def _blend_samples(self) -> np.ndarray:
+        """This thread's (blend samples, 3) uint8 buffer for the blend segments' samples."""
+        buffer = getattr(self._scratch, "samples", None)
+        if buffer is None:
+            blend = self._blend_segments
+            total = int((blend[:, SEG_HEIGHT] * blend[:, SEG_WIDTH]).sum())
+            buffer = self._scratch.samples = np.empty((total, 3), dtype=np.uint8)
+        return buffer
+
+    def stitch(self, images: Sequence[np.ndarray | None], kernel: str = "cv2", *,
+               out: np.ndarray | None = None) -> np.ndarray:
         """Six (H_i, W_i, 3) uint8 BGR images in C1..C6 order -> (H, W, 3) uint8 BGR panorama.
 
-        ``kernel`` picks the implementation (identical output): ``cv2`` (remap + numba blend, the
-        faster on one thread) or ``numba`` (fused gather + blend).
+        ``kernel`` picks the implementation (identical output): ``cv2`` (remap straight into the
+        panorama + numba blend of the shared columns, the faster on one thread) or ``numba`` (fused
+        gather + blend). ``out``, a C-contiguous (H, W, 3) uint8 array, receives the panorama (every
+        pixel is written), so a caller stitching many frames reuses one buffer; by default a new one.
 
         Raises:
             DataError: naming the camera, when an image is missing or its size or type is wrong.
         """
         frames = tuple(self._checked(images))
-        out = np.empty(self.pano_size + (3,), dtype=np.uint8)
+        if out is None:
+            out = np.empty(self.pano_size + (3,), dtype=np.uint8)
+        elif out.shape != self.pano_size + (3,) or out.dtype != np.uint8 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous {self.pano_size + (3,)} uint8 array, got "
+                             f"{out.dtype} {out.shape}")
         if kernel == "cv2":
-            samples = remap_segments(frames, self.segments, self.map1, self.map2)
-            blend_rows(samples, self.weights, self.segments, out, numba.get_num_threads())
+            remap_segments(frames, self._direct_segments, self.map1, self.map2, out)
+            samples = self._blend_samples()
+            remap_segments(frames, self._blend_segments, self.map1, self.map2, samples)
+            blend_columns(samples, self.weights, self._blend_segments, self.blend_columns, out,
+                          numba.get_num_threads())
         elif kernel == "numba":
             gather_blend_rows(frames, self.segments, self.map1, self.map2, self.weights, BILINEAR, out)
         else:
@@ -318,36 +356,61 @@ def build_lookup_table(rig: Rig, geometry: Geometry, *, pano_size: tuple[int, in
         sizes=np.array([(cam.width, cam.height) for cam in rig], dtype=np.int64),
         coverage=coverage,
         boxes=np.array(boxes, dtype=np.int64),
-        **_segments(windows, fixed),
+        **_segments(windows, fixed, pano_size),
         **border_entries,
     )
 
 
-def _segments(windows: list[_Window], fixed: list[np.ndarray]) -> dict[str, np.ndarray]:
+def _sole_columns(win: _Window, weights: np.ndarray, height: int) -> np.ndarray:
+    """Mask of the window's columns where it alone covers the whole panorama height (weight WEIGHT_ONE)."""
+    if win.rows != slice(0, height):
+        return np.zeros(weights.shape[1], dtype=bool)
+    return (weights == WEIGHT_ONE).all(axis=0)
+
+
+def _segments(windows: list[_Window], fixed: list[np.ndarray], pano_size: tuple[int, int]) -> dict[str, np.ndarray]:
     """Pack the fast-pass samples (normalised weight > 0) of all windows into flat segment arrays.
 
+    The columns a window sees alone over the whole height become *direct* segments, remapped straight
+    into the panorama; its other samples, cut to the columns no window sees alone (the blended
+    columns), become blend segments, stored first so that their samples fill a buffer from offset 0.
     Consumes ``windows`` and ``fixed`` (emptied as it goes, to keep the peak memory low).
     """
-    blocks = [_blocks(weights > 0) for weights in fixed]
-    total = sum((rows.stop - rows.start) * (cols.stop - cols.start) for bl in blocks for rows, cols in bl)
+    height, width = pano_size
+    sole = np.zeros(width, dtype=bool)
+    for win, weights in zip(windows, fixed):
+        sole[win.cols] |= _sole_columns(win, weights, height)
+    pieces: list[tuple[bool, int, slice, slice]] = []  # direct?, window, rows and columns inside it
+    for index, (win, weights) in enumerate(zip(windows, fixed)):
+        blended = (weights > 0) & ~sole[win.cols][None, :]
+        pieces += [(False, index, rows, cols) for rows, cols in _blocks(blended)]
+        pieces += [(True, index, slice(0, height), cols) for cols in _runs(_sole_columns(win, weights, height))]
+    pieces.sort(key=lambda piece: piece[0])  # blend segments first (a stable sort keeps window order)
+    total = sum((rows.stop - rows.start) * (cols.stop - cols.start) for _, _, rows, cols in pieces)
     map1 = np.empty((total, 2), dtype=np.int16)
     map2 = np.empty(total, dtype=np.uint16)
     packed = np.empty(total, dtype=np.uint16)
     segments, offset = [], 0
-    for win_blocks in blocks:
-        win, weights = windows.pop(0), fixed.pop(0)
-        for rows, cols in win_blocks:
-            keep = weights[rows, cols] > 0
-            h, w = keep.shape
-            span = slice(offset, offset + h * w)
-            m1, m2 = cv2.convertMaps(np.where(keep, win.x[rows, cols], 0), np.where(keep, win.y[rows, cols], 0),
-                                     cv2.CV_16SC2)
-            map1[span], map2[span] = m1.reshape(-1, 2), m2.reshape(-1)
-            packed[span] = weights[rows, cols].reshape(-1)
-            segments.append((win.camera, win.rows.start + rows.start, win.cols.start + cols.start, h, w, offset))
-            offset += h * w
+    last_use = {index: n for n, (_, index, _, _) in enumerate(pieces)}
+    for n, (direct, index, rows, cols) in enumerate(pieces):
+        win, weights = windows[index], fixed[index]
+        local = weights[rows, cols]
+        keep = np.ones(local.shape, dtype=bool) if direct else (local > 0) & ~sole[win.cols][cols][None, :]
+        h, w = keep.shape
+        span = slice(offset, offset + h * w)
+        m1, m2 = cv2.convertMaps(np.where(keep, win.x[rows, cols], 0), np.where(keep, win.y[rows, cols], 0),
+                                 cv2.CV_16SC2)
+        map1[span], map2[span] = m1.reshape(-1, 2), m2.reshape(-1)
+        packed[span] = np.where(keep, local, 0).reshape(-1)
+        segments.append((win.camera, win.rows.start + rows.start, win.cols.start + cols.start, h, w, offset))
+        offset += h * w
+        if last_use[index] == n:
+            windows[index] = fixed[index] = None  # free the window's float samples early
+    windows.clear()
+    fixed.clear()
     return {"segments": np.array(segments, dtype=np.int64).reshape(-1, 6), "map1": map1, "map2": map2,
-            "weights": packed}
+            "weights": packed, "direct": np.array([piece[0] for piece in pieces], dtype=bool),
+            "blend_columns": np.array([(run.start, run.stop) for run in _runs(~sole)], dtype=np.int64).reshape(-1, 2)}
 
 
 # ---- caching --------------------------------------------------------------------------------------

@@ -4,9 +4,12 @@ A table stores, per camera segment (a panorama rectangle the camera covers), Ope
 sampling maps (``map1`` int16 (x0, y0), ``map2`` uint16 fraction index in 1/32 pixel, what
 ``cv2.convertMaps`` makes) and blend weights in units of 1/``WEIGHT_ONE``. ``WEIGHT_ONE`` = 65520 is
 divisible by 1..6, so the plain average of up to six cameras is exact and a constant colour stays
-constant. Two interchangeable kernels compute the same panorama:
+constant. A panorama pixel is round(sum of weight x sample / WEIGHT_ONE), 0 where no camera
+contributes; a weight of WEIGHT_ONE gives the sample itself. Two interchangeable kernels compute it:
 
-- ``cv2``: one ``cv2.remap`` per segment into a sample buffer, then a numba pass that blends rows;
+- ``cv2``: a *direct* segment (full height, every weight WEIGHT_ONE: the columns one camera sees
+  alone) is ``cv2.remap``-ed straight into its panorama rectangle; the other segments are remapped
+  into a small sample buffer and a numba pass blends the columns they cover (:func:`blend_columns`);
 - ``numba``: one fused numba pass that gathers, interpolates and blends (no sample buffer).
 
 Pixels whose result depends on pixel values (the authors' border rule, see
@@ -46,61 +49,51 @@ def _bilinear_coefficients() -> np.ndarray:
 BILINEAR = _bilinear_coefficients()
 
 
-def remap_segments(images: Sequence[np.ndarray], segments: np.ndarray, map1: np.ndarray,
-                   map2: np.ndarray) -> np.ndarray:
-    """Bilinear samples of every segment with ``cv2.remap``: (total, 3) uint8, segment after segment."""
-    samples = np.empty((len(map2), 3), dtype=np.uint8)
-    for cam, _, _, height, width, offset in segments:
+def remap_segments(images: Sequence[np.ndarray], segments: np.ndarray, map1: np.ndarray, map2: np.ndarray,
+                   dst: np.ndarray) -> None:
+    """Bilinear samples of every segment with ``cv2.remap``, written into ``dst`` without a copy.
+
+    ``dst`` is the (H, W, 3) uint8 panorama (each segment into its own rectangle, a strided view that
+    cv2.remap fills in place) or a (samples, 3) uint8 buffer (each segment at its offset).
+    """
+    into_panorama = dst.ndim == 3
+    for cam, row, col, height, width, offset in segments:
         span = slice(offset, offset + height * width)
+        target = dst[row:row + height, col:col + width] if into_panorama else dst[span].reshape(height, width, 3)
         cv2.remap(images[cam], map1[span].reshape(height, width, 2), map2[span].reshape(height, width),
-                  cv2.INTER_LINEAR, dst=samples[span].reshape(height, width, 3),
-                  borderMode=cv2.BORDER_REPLICATE)
-    return samples
+                  cv2.INTER_LINEAR, dst=target, borderMode=cv2.BORDER_REPLICATE)
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def blend_rows(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray, out: np.ndarray,
-               bands: int) -> None:
-    """out[r, c] = sum over segments of weight * sample / WEIGHT_ONE, rounded; 0 where nothing covers.
+def blend_columns(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray, columns: np.ndarray,
+                  out: np.ndarray, bands: int) -> None:
+    """out[r, c] = round(sum over segments of weight * sample / WEIGHT_ONE) in the column runs ``columns``.
 
-    Most pixels have one camera at full weight and are copied; only overlap pixels go through an
-    integer accumulator, which is reset at just the columns it touched. Rows are split into one
-    band per thread (``bands`` = numba's thread count) so each allocates its accumulator once.
+    ``columns`` (n, 2) holds [start, stop) runs; only their pixels are written (0 where nothing
+    covers), every other column belongs to a direct segment. Samples are indexed by the segments'
+    offsets. Rows are split into one band per thread (``bands`` = numba's thread count) so each
+    allocates its integer accumulator once; it is reset at the blended columns only.
     """
     height, width = out.shape[0], out.shape[1]
+    half, one = np.uint32(WEIGHT_ONE // 2), np.uint32(WEIGHT_ONE)
     for band in numba.prange(bands):
-        acc = np.zeros((width, 3), dtype=np.int32)
-        touched = np.zeros(width, dtype=np.bool_)
-        shared = np.empty(width, dtype=np.int64)
+        acc = np.zeros((width, 3), dtype=np.uint32)  # at most 6 x WEIGHT_ONE x 255 < 2^32
         for r in range(band * height // bands, (band + 1) * height // bands):
-            out[r] = 0
-            n_shared = 0
             for s in range(segments.shape[0]):
                 row0, col0 = segments[s, SEG_ROW], segments[s, SEG_COL]
                 seg_h, seg_w = segments[s, SEG_HEIGHT], segments[s, SEG_WIDTH]
                 if r < row0 or r >= row0 + seg_h:
                     continue
                 base = segments[s, SEG_OFFSET] + (r - row0) * seg_w
-                for c in range(seg_w):
-                    w = np.int32(weights[base + c])
-                    if w == WEIGHT_ONE:
-                        out[r, col0 + c, 0] = samples[base + c, 0]
-                        out[r, col0 + c, 1] = samples[base + c, 1]
-                        out[r, col0 + c, 2] = samples[base + c, 2]
-                    elif w:
-                        col = col0 + c
-                        if not touched[col]:
-                            touched[col] = True
-                            shared[n_shared] = col
-                            n_shared += 1
-                        for k in range(3):
-                            acc[col, k] += w * np.int32(samples[base + c, k])
-            for i in range(n_shared):
-                col = shared[i]
-                for k in range(3):
-                    out[r, col, k] = (acc[col, k] + WEIGHT_ONE // 2) // WEIGHT_ONE
-                    acc[col, k] = 0
-                touched[col] = False
+                for c in range(seg_w):  # branch-free: a zero weight adds 0
+                    w = np.uint32(weights[base + c])
+                    for k in range(3):
+                        acc[col0 + c, k] += w * np.uint32(samples[base + c, k])
+            for run in range(columns.shape[0]):
+                for c in range(columns[run, 0], columns[run, 1]):
+                    for k in range(3):
+                        out[r, c, k] = (acc[c, k] + half) // one
+                        acc[c, k] = 0
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
@@ -148,11 +141,12 @@ def apply_border_rule(images: tuple, out: np.ndarray, pixels: np.ndarray, starts
     source x, y and weight. Each entry is sampled bilinearly on cv2's 1/32 grid in float, a tap
     outside the camera's ``boxes`` row (x_lo, y_lo, x_hi, y_hi) reading -1; entries whose blue
     channel comes out below 0 are dropped; the rest are averaged with their weights, rounded and
-    saturated (0 when none is left).
+    saturated (0 when none is left). Only the listed pixels of ``out`` are touched, with scalar
+    accumulators (no buffer of any size is allocated).
     """
     width = out.shape[1]
     for p in range(pixels.shape[0]):
-        total = np.zeros(3)
+        total0 = total1 = total2 = 0.0
         weight_sum = 0.0
         for e in range(starts[p], starts[p + 1]):
             cam = cameras[e]
@@ -161,7 +155,7 @@ def apply_border_rule(images: tuple, out: np.ndarray, pixels: np.ndarray, starts
             qy = np.floor(ys[e] * SUBPIXEL + 0.5)
             x0, y0 = int(np.floor(qx / SUBPIXEL)), int(np.floor(qy / SUBPIXEL))
             fx, fy = qx / SUBPIXEL - x0, qy / SUBPIXEL - y0
-            value = np.zeros(3)
+            value0 = value1 = value2 = 0.0
             for dy in range(2):
                 wy = fy if dy else 1.0 - fy
                 yy = y0 + dy
@@ -170,14 +164,20 @@ def apply_border_rule(images: tuple, out: np.ndarray, pixels: np.ndarray, starts
                     if w == 0.0:
                         continue
                     xx = x0 + dx
-                    inside = boxes[cam, 0] <= xx <= boxes[cam, 2] and boxes[cam, 1] <= yy <= boxes[cam, 3]
-                    for k in range(3):
-                        value[k] += w * (image[yy, xx, k] if inside else -1.0)
-            if value[0] >= 0.0:
+                    if boxes[cam, 0] <= xx <= boxes[cam, 2] and boxes[cam, 1] <= yy <= boxes[cam, 3]:
+                        value0 += w * image[yy, xx, 0]
+                        value1 += w * image[yy, xx, 1]
+                        value2 += w * image[yy, xx, 2]
+                    else:
+                        value0 -= w
+                        value1 -= w
+                        value2 -= w
+            if value0 >= 0.0:
                 weight_sum += weights[e]
-                for k in range(3):
-                    total[k] += weights[e] * value[k]
+                total0 += weights[e] * value0
+                total1 += weights[e] * value1
+                total2 += weights[e] * value2
         r, c = pixels[p] // width, pixels[p] % width
-        for k in range(3):
-            v = np.floor(total[k] / weight_sum + 0.5) if weight_sum > 0 else 0.0
+        for k, total in enumerate((total0, total1, total2)):
+            v = np.floor(total / weight_sum + 0.5) if weight_sum > 0 else 0.0
             out[r, c, k] = min(max(v, 0.0), 255.0)
