@@ -4,18 +4,22 @@ All in one process, on the same frames (>= 40 real-size frames, 8 with ``--quick
 
 1. the floor (``benchlib.StitchFloor``: 6x cv2.imdecode + one cv2.remap per camera over its covered
    columns with the fastest prebuilt maps + one cv2.imencode q95), CPU ms per frame;
-2. one worker's frame, stage by stage as ``stitcher.build`` runs it (read files, decode, remap,
-   blend, border rule, encode, labels, HDF5 append), CPU ms per stage;
+2. one worker's frame, stage by stage as ``stitcher.build`` runs it (read files, decode, remap of the
+   direct segments straight into the panorama, remap of the blend segments into the sample buffer,
+   blend of the shared columns, border rule, encode, labels, HDF5 append), CPU ms per stage, run one
+   after another on this thread (the build overlaps read files and HDF5 append with the rest on a
+   reader and a writer thread; their CPU time counts all the same);
 3. whole builds: 1 frame (``--limit 1``), then N frames with 1 worker (in-process) and 2 workers.
 
 Columns: "CPU ms/frame" is this process's CPU time per frame (one thread, so other jobs on the machine
 inflate it less than wall time); "share" divides a stage's CPU ms by the 1-worker build's steady CPU
 ms/frame; "x floor" divides CPU ms/frame by the floor's CPU ms/frame of this run; "x own stitch" by the
 sum of the stitch stages (read files..encode, the library's own stitch); "per-frame overhead" is the steady
-build's CPU ms/frame minus the sum of the stages (progress, queue, Python per frame).
+build's CPU ms/frame minus the sum of the stages (progress, queue, threads, Python per frame).
 For builds: "start-up s" is wall time from the call to the first finished frame (the --limit 1 build runs
 first, so it also meets this process's cold caches), "steady frames/s"
-counts frames between the first and the last finished one, "x 1 worker" divides steady frames/s by
+counts frames between the first and the last finished one, "steady wall ms/frame" is its inverse (below
+the CPU ms/frame where the reader and writer threads overlap with compute), "x 1 worker" divides steady frames/s by
 the 1-worker build's. The lookup-table cache is warmed first: a real build meets a few distinct rigs
 over tens of thousands of frames.
 
@@ -40,7 +44,7 @@ from stitcher.build import BuildOptions, prepare_build, run_build
 from stitcher.codec import decode_image_bytes, encode_panorama
 from stitcher.geometry import PaperGeometry
 from stitcher.lut import get_lookup_table
-from stitcher.remap import apply_border_rule, blend_rows, remap_segments
+from stitcher.remap import apply_border_rule, blend_columns, remap_segments
 from stitcher.shards import ShardWriter
 from stitcher.sources.base import DataSource, FrameRef
 from stitcher.sources.nuscenes import NuScenesSource
@@ -48,7 +52,9 @@ from stitcher.synth import make_nuscenes
 
 TARGET_STITCH, TARGET_BUILD, TARGET_SCALING = 1.1, 1.3, 1.8
 SHARD_SIZE = 8
-STAGES = ("read files", "decode", "remap", "blend", "border rule", "encode", "labels", "HDF5 append")
+STAGES = ("read files", "decode", "remap into panorama", "remap shared columns", "blend", "border rule", "encode",
+          "labels", "HDF5 append")
+STITCH_STAGES = STAGES[:STAGES.index("encode") + 1]
 
 
 @contextmanager
@@ -71,6 +77,7 @@ def all_frames(source: DataSource) -> list[FrameRef]:
 def frame_stages(source: DataSource, frames: list[FrameRef], cache_dir: Path, shard: Path) -> dict[str, float]:
     """Mean CPU ms per stage of one worker's frame, the stages of ``_Worker.frame`` and ``shard`` taken apart."""
     table = get_lookup_table(frames[0].rig, PaperGeometry(), cache_dir=cache_dir)
+    pano, samples = np.empty((*table.pano_size, 3), dtype=np.uint8), table.sample_buffer()
     spent = dict.fromkeys(STAGES, 0.0)
     with ShardWriter(shard, dataset=source.dataset, split="bench", classes=list(source.classes)) as writer:
         for frame in frames:
@@ -79,10 +86,11 @@ def frame_stages(source: DataSource, frames: list[FrameRef], cache_dir: Path, sh
             clock.append(time.process_time())
             images = tuple(decode_image_bytes(d, str(p)) for d, p in zip(data, frame.image_paths))
             clock.append(time.process_time())
-            samples = remap_segments(images, table.segments, table.map1, table.map2)
+            remap_segments(images, table.direct_segments, table.map1, table.map2, pano)
             clock.append(time.process_time())
-            pano = np.empty((*table.pano_size, 3), dtype=np.uint8)
-            blend_rows(samples, table.weights, table.segments, pano, 1)
+            remap_segments(images, table.blend_segments, table.map1, table.map2, samples)
+            clock.append(time.process_time())
+            blend_columns(samples, table.weights, table.blend_segments, table.blend_columns, pano, 1)
             clock.append(time.process_time())
             apply_border_rule(images, pano, table.border_pixels, table.border_starts, table.border_cameras,
                               table.border_x, table.border_y, table.border_weights, table.boxes)
@@ -139,7 +147,7 @@ def run(source: DataSource, tmp: Path) -> None:
         single = timed_build(source, tmp / "out-1", cache, workers=1, shard_size=SHARD_SIZE)
     pool = timed_build(source, tmp / "out-2", cache, workers=2, shard_size=SHARD_SIZE)
     build_ms = single["steady_cpu_ms"]
-    stitch_ms = sum(stages[s] for s in ("read files", "decode", "remap", "blend", "border rule", "encode"))
+    stitch_ms = sum(stages[s] for s in STITCH_STAGES)
     overhead = build_ms - sum(stages.values())
     rows = [(stage, f"{ms:.1f}", f"{ms / build_ms:.1%}", "-", "-") for stage, ms in [*stages.items(),
                                                                                  ("per-frame overhead", overhead)]]
@@ -147,7 +155,7 @@ def run(source: DataSource, tmp: Path) -> None:
               f"{stitch_ms / floor_ms:.2f}", "1.00"),
              ("build, 1 worker, steady", f"{build_ms:.1f}", "100.0%", f"{build_ms / floor_ms:.2f}",
               f"{build_ms / stitch_ms:.2f}"),
-             (f"floor ({floor.map_type} maps)", f"{floor_ms:.1f}", f"{floor_ms / build_ms:.1%}", "1.00", "-")]
+             (f"floor ({floor.map_type} maps, {floor.samples / 1e6:.2f} M samples)", f"{floor_ms:.1f}", f"{floor_ms / build_ms:.1%}", "1.00", "-")]
     print(f"{len(frames)} frames, 6 x 1600x900 JPEG -> 600x9600 q95, cv2/numba on 1 thread")
     print_table(("stage of one worker's frame", "CPU ms/frame", "share", "x floor", "x own stitch"), rows)
     print()
@@ -156,9 +164,9 @@ def run(source: DataSource, tmp: Path) -> None:
                          ("N frames, 2 workers", pool)):
         build_rows.append((name, str(result["frames"]), f"{result['wall']:.2f}", f"{result['startup']:.2f}",
                            f"{result['fps']:.2f}", f"{result['steady_fps']:.2f}",
-                           f"{result['steady_fps'] / single['steady_fps']:.2f}"))
-    print_table(("build", "frames", "wall s", "start-up s", "frames/s whole", "steady frames/s", "x 1 worker"),
-                build_rows)
+                           f"{1e3 / result['steady_fps']:.1f}", f"{result['steady_fps'] / single['steady_fps']:.2f}"))
+    print_table(("build", "frames", "wall s", "start-up s", "frames/s whole", "steady frames/s",
+                 "steady wall ms/frame", "x 1 worker"), build_rows)
     print(f"targets: stitch <= {TARGET_STITCH}x floor (here {stitch_ms / floor_ms:.2f}), build <= {TARGET_BUILD}x "
           f"floor on 1 worker (here {build_ms / floor_ms:.2f}), 2 workers >= {TARGET_SCALING}x 1 worker "
           f"(here {pool['steady_fps'] / single['steady_fps']:.2f})")

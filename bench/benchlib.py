@@ -58,7 +58,7 @@ def camera_windows(table: LookupTable) -> list[tuple[int, slice, slice, np.ndarr
     """(camera, rows, columns, map1, map2) of each run of columns a camera's segments cover.
 
     However the table cuts a camera's samples into segments, a window is the bounding rectangle of one
-    contiguous column run of them, with the segments' fixed-point maps pasted in (0 elsewhere), so the
+    contiguous column run of them, with the segments' OpenCV maps pasted in (0 elsewhere), so the
     floor samples what the table does in the fewest remap calls.
     """
     windows = []
@@ -75,13 +75,14 @@ def camera_windows(table: LookupTable) -> list[tuple[int, slice, slice, np.ndarr
             row0, col0 = min(s[SEG_ROW] for s in group), min(s[SEG_COL] for s in group)
             row1 = max(s[SEG_ROW] + s[SEG_HEIGHT] for s in group)
             col1 = max(s[SEG_COL] + s[SEG_WIDTH] for s in group)
-            map1 = np.zeros((row1 - row0, col1 - col0, 2), dtype=np.int16)
-            map2 = np.zeros((row1 - row0, col1 - col0), dtype=np.uint16)
+            size = (row1 - row0, col1 - col0)
+            map1 = np.zeros(size + table.map1.shape[1:], dtype=table.map1.dtype)
+            map2 = np.zeros(size + table.map2.shape[1:], dtype=table.map2.dtype)
             for _, row, col, height, width, offset in group:
                 span = slice(offset, offset + height * width)
                 rows, cols = slice(row - row0, row - row0 + height), slice(col - col0, col - col0 + width)
-                map1[rows, cols] = table.map1[span].reshape(height, width, 2)
-                map2[rows, cols] = table.map2[span].reshape(height, width)
+                map1[rows, cols] = table.map1[span].reshape(height, width, *table.map1.shape[1:])
+                map2[rows, cols] = table.map2[span].reshape(height, width, *table.map2.shape[1:])
             windows.append((int(camera), slice(int(row0), int(row1)), slice(int(col0), int(col1)), map1, map2))
     return windows
 

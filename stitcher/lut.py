@@ -55,7 +55,8 @@ class LookupTable:
     Attributes:
         names: camera names, C1..C6 (for error messages); sizes: (6, 2) image width, height.
         segments: (n, 6) int64 rows of camera, first row, first column, rows, columns, offset.
-        map1, map2: flat cv2 fixed-point sampling maps of all segments ((total, 2) int16, (total,) uint16).
+        map1, map2: flat source x and y of all segments' samples, (total,) float32 on cv2's 1/32 pixel
+            grid (cv2.remap's CV_32FC1 maps: exactly its fixed-point positions, and the faster map type).
         weights: (total,) uint16 normalised blend weights, WEIGHT_ONE = 1.
         direct: (n,) bool, True for a segment remapped straight into the panorama (full height, every
             weight WEIGHT_ONE, no other segment's samples in its columns); the others are blended and
@@ -99,18 +100,20 @@ class LookupTable:
         object.__setattr__(self, "_scratch", threading.local())
 
     @cached_property
-    def _direct_segments(self) -> np.ndarray:
+    def direct_segments(self) -> np.ndarray:
+        """The rows of ``segments`` remapped straight into the panorama."""
         return self.segments[self.direct]
 
     @cached_property
-    def _blend_segments(self) -> np.ndarray:
+    def blend_segments(self) -> np.ndarray:
+        """The rows of ``segments`` sampled into :meth:`sample_buffer` and blended; their offsets start at 0."""
         return self.segments[~self.direct]
 
-    def _blend_samples(self) -> np.ndarray:
-        """This thread's (blend samples, 3) uint8 buffer for the blend segments' samples."""
+    def sample_buffer(self) -> np.ndarray:
+        """This thread's (blend samples, 3) uint8 buffer for the blend segments' samples, reused per stitch."""
         buffer = getattr(self._scratch, "samples", None)
         if buffer is None:
-            blend = self._blend_segments
+            blend = self.blend_segments
             total = int((blend[:, SEG_HEIGHT] * blend[:, SEG_WIDTH]).sum())
             buffer = self._scratch.samples = np.empty((total, 3), dtype=np.uint8)
         return buffer
@@ -134,10 +137,10 @@ class LookupTable:
             raise ValueError(f"out must be a C-contiguous {self.pano_size + (3,)} uint8 array, got "
                              f"{out.dtype} {out.shape}")
         if kernel == "cv2":
-            remap_segments(frames, self._direct_segments, self.map1, self.map2, out)
-            samples = self._blend_samples()
-            remap_segments(frames, self._blend_segments, self.map1, self.map2, samples)
-            blend_columns(samples, self.weights, self._blend_segments, self.blend_columns, out,
+            remap_segments(frames, self.direct_segments, self.map1, self.map2, out)
+            samples = self.sample_buffer()
+            remap_segments(frames, self.blend_segments, self.map1, self.map2, samples)
+            blend_columns(samples, self.weights, self.blend_segments, self.blend_columns, out,
                           numba.get_num_threads())
         elif kernel == "numba":
             gather_blend_rows(frames, self.segments, self.map1, self.map2, self.weights, BILINEAR, out)
@@ -387,8 +390,8 @@ def _segments(windows: list[_Window], fixed: list[np.ndarray], pano_size: tuple[
         pieces += [(True, index, slice(0, height), cols) for cols in _runs(_sole_columns(win, weights, height))]
     pieces.sort(key=lambda piece: piece[0])  # blend segments first (a stable sort keeps window order)
     total = sum((rows.stop - rows.start) * (cols.stop - cols.start) for _, _, rows, cols in pieces)
-    map1 = np.empty((total, 2), dtype=np.int16)
-    map2 = np.empty(total, dtype=np.uint16)
+    map1 = np.empty(total, dtype=np.float32)
+    map2 = np.empty(total, dtype=np.float32)
     packed = np.empty(total, dtype=np.uint16)
     segments, offset = [], 0
     last_use = {index: n for n, (_, index, _, _) in enumerate(pieces)}
@@ -398,9 +401,11 @@ def _segments(windows: list[_Window], fixed: list[np.ndarray], pano_size: tuple[
         keep = np.ones(local.shape, dtype=bool) if direct else (local > 0) & ~sole[win.cols][cols][None, :]
         h, w = keep.shape
         span = slice(offset, offset + h * w)
-        m1, m2 = cv2.convertMaps(np.where(keep, win.x[rows, cols], 0), np.where(keep, win.y[rows, cols], 0),
-                                 cv2.CV_16SC2)
-        map1[span], map2[span] = m1.reshape(-1, 2), m2.reshape(-1)
+        # Snapped to the 1/32 grid as cv2.remap snaps them (rounding, int16 saturation), then back to float.
+        fixed_point = cv2.convertMaps(np.where(keep, win.x[rows, cols], 0), np.where(keep, win.y[rows, cols], 0),
+                                      cv2.CV_16SC2)
+        snapped_x, snapped_y = cv2.convertMaps(*fixed_point, cv2.CV_32FC1)
+        map1[span], map2[span] = snapped_x.reshape(-1), snapped_y.reshape(-1)
         packed[span] = np.where(keep, local, 0).reshape(-1)
         segments.append((win.camera, win.rows.start + rows.start, win.cols.start + cols.start, h, w, offset))
         offset += h * w

@@ -1,8 +1,9 @@
 """Builders and checks shared by several test modules (no test module imports another).
 
 Toy shard sets (the real shard format), hand-made nuScenes-360 shard sets, random selective-scan inputs,
-an independent box rasteriser for nuScenes objects, the one-line CLI failure check and the bounds within
-which our stitch reproduces the authors' panorama of the genuine frame (scene-0061).
+an independent box rasteriser for nuScenes objects, the one-line CLI failure check, the bounds within
+which our stitch reproduces the authors' panorama of the genuine frame (scene-0061), and a lookup table's
+stitch written plainly (:func:`reference_stitch`) that the library's kernels must equal bit for bit.
 
 Reference bounds, measured (OpenCV 4.11, paper geometry): lossless (in memory or ``--codec png``) 53.0 dB
 PSNR with 738 of 5,760,000 pixels off by more than 5 grey levels in some channel; the default JPEG q95 path
@@ -22,8 +23,10 @@ from nuscenes.utils.data_classes import Box
 from pyquaternion import Quaternion
 
 from stitcher.classes import NUSCENES_CLASSES
+from stitcher.lut import LookupTable
 from stitcher.panorama import column_azimuth
 from stitcher.procedural_shards import write_procedural_shards
+from stitcher.remap import SUBPIXEL, WEIGHT_ONE
 from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
 
 
@@ -203,3 +206,56 @@ def independent_mask(records: list[dict], pose: np.ndarray, prefix: str) -> tupl
         inside |= shapely.contains_xy(footprint, centres[:, 0], centres[:, 1])
         near_edge |= shapely.distance(footprint.exterior, shapely.points(centres)) < 1e-6
     return inside.reshape(200, 200), near_edge.reshape(200, 200)
+
+
+def reference_stitch(table: LookupTable, images: list[np.ndarray]) -> np.ndarray:
+    """A table's stitch written plainly: (H, W, 3) uint8 round(sum of weight x sample / WEIGHT_ONE).
+
+    Every segment is remapped on its own with cv2.remap, the weighted samples are summed over the whole
+    panorama in int64 and rounded once (the pre-fusion pipeline: sample buffer, then blend); the
+    border-rule pixels are then recomputed with numpy, entry by entry in table order, in the authors'
+    float arithmetic.
+    """
+    total = np.zeros((*table.pano_size, 3), dtype=np.int64)
+    for cam, row, col, height, width, offset in table.segments:
+        span = slice(offset, offset + height * width)
+        sample = cv2.remap(images[cam], table.map1[span].reshape(height, width),
+                           table.map2[span].reshape(height, width), cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        total[row:row + height, col:col + width] += table.weights[span].reshape(height, width, 1).astype(np.int64) * sample
+    out = ((total + WEIGHT_ONE // 2) // WEIGHT_ONE).astype(np.uint8)
+    if len(table.border_pixels):
+        out.reshape(-1, 3)[table.border_pixels] = _border_values(table, images)
+    return out
+
+
+def _border_values(table: LookupTable, images: list[np.ndarray]) -> np.ndarray:
+    """(border pixels, 3) uint8 values of the border rule (stitcher.panorama.CameraSampling)."""
+    cams = table.border_cameras
+    qx, qy = np.floor(table.border_x * SUBPIXEL + 0.5), np.floor(table.border_y * SUBPIXEL + 0.5)
+    x0, y0 = np.floor(qx / SUBPIXEL).astype(np.int64), np.floor(qy / SUBPIXEL).astype(np.int64)
+    fx, fy = qx / SUBPIXEL - x0, qy / SUBPIXEL - y0
+    value = np.zeros((len(cams), 3))
+    for dy in (0, 1):
+        for dx in (0, 1):
+            w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
+            xx, yy = x0 + dx, y0 + dy
+            box = table.boxes[cams]
+            inside = (box[:, 0] <= xx) & (xx <= box[:, 2]) & (box[:, 1] <= yy) & (yy <= box[:, 3])
+            tap = np.full((len(cams), 3), -1.0)
+            for cam in np.unique(cams):
+                read = inside & (w != 0) & (cams == cam)
+                tap[read] = images[cam][yy[read], xx[read]]
+            value += np.where((w != 0)[:, None], w[:, None] * tap, 0.0)
+    kept = value[:, 0] >= 0
+    starts, stops = table.border_starts[:-1], table.border_starts[1:]
+    totals, weight_sums = np.zeros((len(starts), 3)), np.zeros(len(starts))
+    for j in range(int((stops - starts).max())):  # entry j of every pixel, in table order
+        has = starts + j < stops
+        e = (starts + j)[has]
+        use = kept[e]
+        weight_sums[has] += np.where(use, table.border_weights[e], 0.0)
+        totals[has] += np.where(use[:, None], table.border_weights[e][:, None] * value[e], 0.0)
+    safe = np.where(weight_sums > 0, weight_sums, 1.0)
+    rounded = np.where(weight_sums[:, None] > 0, np.floor(totals / safe[:, None] + 0.5), 0.0)
+    return np.clip(rounded, 0, 255).astype(np.uint8)

@@ -1,16 +1,23 @@
-"""Build planning without pixels: shard cutting, --part selection, option validation."""
+"""Build planning without pixels: shard cutting, --part selection, option validation; and the worker's
+reader / compute / writer threads on a source whose panoramas come encoded (nothing to stitch)."""
 
 from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from stitcher.build import BuildOptions, Part, plan_shards
+from stitcher.build import BuildOptions, Part, plan_shards, prepare_build, run_build
 from stitcher.camera import Camera, Rig
 from stitcher.errors import OneBevError
-from stitcher.sources.base import FrameRef
+from stitcher.inputs import read_bytes
+from stitcher.shards import ShardReader
+from stitcher.sources.base import DataSource, FrameRef
+from stitcher.sources.grids import NUSCENES_BEV
 
 K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 25.0], [0.0, 0.0, 1.0]])
 RIG = Rig(tuple(Camera(f"C{i}", 100, 50, K, np.eye(3), np.zeros(3), 70.0) for i in range(1, 7)))
@@ -78,3 +85,65 @@ def test_content_excludes_how_the_build_runs() -> None:
     base = BuildOptions()
     assert BuildOptions(workers=7, part=Part(1, 3), skip_bad=True).content() == base.content()
     assert BuildOptions(codec="png").content() != base.content()
+
+
+class EncodedSource(DataSource):
+    """Frames whose "panorama" is a file read as is (on the worker's reader thread); labels from ``label``."""
+
+    dataset = "nuscenes-360"
+    classes = ("a", "b")
+    bev_grid = NUSCENES_BEV
+
+    def __init__(self, paths: list[Path], label: Callable[[int], np.ndarray]):
+        self.paths, self.label = paths, label
+
+    def default_splits(self) -> tuple[str, ...]:
+        return ("train",)
+
+    def plan(self, splits: Sequence[str], limit: int | None = None) -> dict[str, list[FrameRef]]:
+        return {"train": [FrameRef("train", f"frame-{i}", f"scene-{i // 4}", i, (str(path),), None, i)
+                          for i, path in enumerate(self.paths)][:limit]}
+
+    def panorama(self, frame: FrameRef) -> bytes:
+        return read_bytes(frame.image_paths[0], "panorama")
+
+    def labels(self, frame: FrameRef) -> np.ndarray:
+        return self.label(frame.label_key)
+
+    def describe(self) -> dict[str, str]:
+        return {"source": "encoded files"}
+
+
+def encoded_files(folder: Path, count: int) -> list[Path]:
+    paths = [folder / f"pano-{i}.bin" for i in range(count)]
+    for i, path in enumerate(paths):
+        path.write_bytes(bytes([i + 1]) * (100 + i))
+    return paths
+
+
+def label_of(index: int) -> np.ndarray:
+    return np.full((2, 200, 200), index % 2, dtype=np.uint8)
+
+
+def test_threads_keep_frame_order_and_a_file_missing_ahead_is_skipped_as_its_own_frame(tmp_path) -> None:
+    paths = encoded_files(tmp_path, 9)
+    paths[4].unlink()
+    options = BuildOptions(workers=1, shard_size=5, skip_bad=True, cache_dir=tmp_path / "cache")
+    summary = run_build(prepare_build(EncodedSource(paths, label_of), tmp_path / "out", options=options))
+    assert (summary.built_frames, summary.skipped_frames) == (8, 1)
+    kept = [i for i in range(9) if i != 4]
+    stored = []
+    for shard in ("shard-00000.h5", "shard-00001.h5"):
+        with ShardReader(tmp_path / "out" / "train" / shard) as reader:
+            stored += [(reader.frame_id(n), reader.pano_bytes(n), int(reader.bev(n).max())) for n in range(len(reader))]
+    assert stored == [(f"frame-{i}", bytes([i + 1]) * (100 + i), i % 2) for i in kept]
+
+
+def test_a_frame_the_writer_thread_rejects_aborts_the_build_leaving_no_shard(tmp_path) -> None:
+    def label(index: int) -> np.ndarray:
+        return np.full((2, 200, 200), 2 if index == 3 else 0, dtype=np.uint8)
+
+    options = BuildOptions(workers=1, shard_size=8, cache_dir=tmp_path / "cache")
+    with pytest.raises(ValueError, match="bev values must be 0 or 1"):
+        run_build(prepare_build(EncodedSource(encoded_files(tmp_path, 6), label), tmp_path / "out", options=options))
+    assert not (tmp_path / "out" / "train").exists() or not any((tmp_path / "out" / "train").iterdir())

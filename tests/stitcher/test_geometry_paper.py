@@ -17,7 +17,7 @@ from stitcher.geometry import PaperGeometry
 from stitcher.lut import build_lookup_table, get_lookup_table
 from stitcher.panorama import ray_directions
 from stitcher.synth.rig import nuscenes_rig
-from tests.support import assert_reproduces_reference
+from tests.support import assert_reproduces_reference, reference_stitch
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +38,13 @@ def test_reproduces_the_authors_panorama(frame_0061, scene_0061, tmp_path):
     table = get_lookup_table(rig, PaperGeometry(), cache_dir=tmp_path)
     assert table.coverage.min() >= 1  # every pixel of the real rig seen
     assert_reproduces_reference(table.stitch(images), reference, "png")  # lossless: as --codec png
+
+
+def test_the_genuine_frame_equals_the_reference_stitch_bit_for_bit(frame_0061):
+    rig, images = frame_0061
+    table = get_lookup_table(rig, PaperGeometry())
+    assert table.direct.any() and len(table.border_pixels) > 0  # both fast paths and the border rule run
+    assert np.array_equal(table.stitch(images), reference_stitch(table, images))
 
 
 def test_offsets_and_radii_of_the_real_rig():

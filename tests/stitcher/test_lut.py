@@ -1,17 +1,22 @@
-"""Lookup tables: caching, kernels, bad input."""
+"""Lookup tables: caching, kernels (against the plain reference stitch), bad input."""
 
 from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
 from stitcher import lut
 from stitcher.camera import Camera, Rig
+from stitcher.camera_subset import CameraSubset
+from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.errors import CalibrationError, DataError
 from stitcher.geometry import CalibratedGeometry, PaperGeometry
+from stitcher.remap import SEG_OFFSET
 from stitcher.synth.rig import nuscenes_rig
+from tests.support import reference_stitch
 
 IMAGE = (160, 90)
 PANO = (60, 960)
@@ -35,10 +40,63 @@ def empty_memory_cache():
     lut._memory.clear()
 
 
-@pytest.mark.parametrize("geometry", [PaperGeometry(), CalibratedGeometry()], ids=str)
-def test_kernels_agree(rig, images, geometry):
+GEOMETRIES = [PaperGeometry(), CalibratedGeometry(), CalibratedGeometry(math.inf)]
+
+
+@pytest.mark.parametrize("pano_size", [PANO, (37, 500)], ids=str)
+@pytest.mark.parametrize("geometry", GEOMETRIES, ids=str)
+def test_both_kernels_equal_the_reference_stitch_bit_for_bit(rig, images, geometry, pano_size):
+    table = lut.build_lookup_table(rig, geometry, pano_size=pano_size)
+    expected = reference_stitch(table, images)
+    assert np.array_equal(table.stitch(images, kernel="cv2"), expected)
+    assert np.array_equal(table.stitch(images, kernel="numba"), expected)
+
+
+def test_a_camera_subset_equals_the_reference_stitch(rig, images):
+    kept = CameraSubset.parse("CAM_FRONT,CAM_FRONT_LEFT,CAM_BACK", NUSCENES_CAMERAS)
+    table = lut.build_lookup_table(rig, PaperGeometry(), pano_size=PANO, cameras=kept)
+    assert np.array_equal(table.stitch(images), reference_stitch(table, images))
+
+
+@pytest.mark.parametrize("geometry", GEOMETRIES, ids=str)
+def test_direct_segments_own_whole_columns_and_the_rest_is_blended(rig, geometry):
     table = lut.build_lookup_table(rig, geometry, pano_size=PANO)
-    assert np.array_equal(table.stitch(images, kernel="cv2"), table.stitch(images, kernel="numba"))
+    height, width = table.pano_size
+    owners = np.zeros(width, dtype=np.int64)
+    for _, row, col, h, w, offset in table.direct_segments:
+        assert (row, h) == (0, height)
+        assert np.all(table.weights[offset:offset + h * w] == lut.WEIGHT_ONE)
+        owners[col:col + w] += 1
+    blended = np.zeros(width, dtype=bool)
+    for start, stop in table.blend_columns:
+        blended[start:stop] = True
+    assert np.array_equal(owners, (~blended).astype(np.int64))  # each column: one direct owner or blended
+    for _, _, col, _, w, _ in table.blend_segments:
+        assert blended[col:col + w].all()
+    assert table.direct.any() and not table.direct.all()
+    assert table.blend_segments[:, SEG_OFFSET].max() < table.direct_segments[:, SEG_OFFSET].min()
+
+
+def test_cv2_remap_writes_a_strided_panorama_view_in_place(images):
+    """The direct segments rely on it: dst= a column slice of the panorama is filled, not copied."""
+    x, y = np.meshgrid(np.linspace(0.0, 159.0, 100, dtype=np.float32), np.linspace(0.0, 89.0, 60, dtype=np.float32))
+    pano = np.zeros((60, 960, 3), dtype=np.uint8)
+    view = pano[:, 100:200]
+    returned = cv2.remap(images[0], x, y, cv2.INTER_LINEAR, dst=view, borderMode=cv2.BORDER_REPLICATE)
+    assert returned is view
+    assert np.array_equal(pano[:, 100:200], cv2.remap(images[0], x, y, cv2.INTER_LINEAR,
+                                                       borderMode=cv2.BORDER_REPLICATE))
+    assert not pano[:, :100].any() and not pano[:, 200:].any()
+
+
+def test_stitch_into_a_reused_buffer_writes_every_pixel(rig, images):
+    table = lut.build_lookup_table(rig, PaperGeometry(), pano_size=PANO)
+    out = np.full((*PANO, 3), 0xAB, dtype=np.uint8)
+    others = [255 - image for image in images]
+    assert table.stitch(others, out=out) is out
+    assert np.array_equal(table.stitch(images, out=out), table.stitch(images))
+    with pytest.raises(ValueError, match="out must be"):
+        table.stitch(images, out=np.zeros((*PANO, 4), dtype=np.uint8))
 
 
 @pytest.mark.parametrize("geometry", [PaperGeometry(), CalibratedGeometry()], ids=str)
