@@ -90,7 +90,7 @@ def frame_stages(source: DataSource, frames: list[FrameRef], cache_dir: Path, sh
             clock.append(time.process_time())
             remap_segments(images, table.blend_segments, table.map1, table.map2, samples)
             clock.append(time.process_time())
-            blend_columns(samples, table.weights, table.blend_segments, table.blend_columns, pano, 1)
+            blend_columns(samples, table.weights, table.blend_segments, table.blend_columns, pano)
             clock.append(time.process_time())
             apply_border_rule(images, pano, table.border_pixels, table.border_starts, table.border_cameras,
                               table.border_x, table.border_y, table.border_weights, table.boxes)

@@ -140,8 +140,7 @@ class LookupTable:
             remap_segments(frames, self.direct_segments, self.map1, self.map2, out)
             samples = self.sample_buffer()
             remap_segments(frames, self.blend_segments, self.map1, self.map2, samples)
-            blend_columns(samples, self.weights, self.blend_segments, self.blend_columns, out,
-                          numba.get_num_threads())
+            blend_columns(samples, self.weights, self.blend_segments, self.blend_columns, out)
         elif kernel == "numba":
             gather_blend_rows(frames, self.segments, self.map1, self.map2, self.weights, BILINEAR, out)
         else:

@@ -65,36 +65,39 @@ def remap_segments(images: Sequence[np.ndarray], segments: np.ndarray, map1: np.
                   cv2.INTER_LINEAR, dst=target, borderMode=cv2.BORDER_REPLICATE)
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True)
 def blend_columns(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray, columns: np.ndarray,
-                  out: np.ndarray, bands: int) -> None:
+                  out: np.ndarray) -> None:
     """out[r, c] = round(sum over segments of weight * sample / WEIGHT_ONE) in the column runs ``columns``.
 
     ``columns`` (n, 2) holds [start, stop) runs; only their pixels are written (0 where nothing
-    covers), every other column belongs to a direct segment. Samples are indexed by the segments'
-    offsets. Rows are split into one band per thread (``bands`` = numba's thread count) so each
-    allocates its integer accumulator once; it is reset at the blended columns only.
+    covers), every other column belongs to a direct segment; the segments lie inside the runs and
+    their samples are indexed by their offsets. One row at a time through an integer accumulator
+    that is reset at the blended columns only. Serial: a build worker runs one thread, and as a
+    parallel loop numba compiled it measurably slower on one.
     """
     height, width = out.shape[0], out.shape[1]
     half, one = np.uint32(WEIGHT_ONE // 2), np.uint32(WEIGHT_ONE)
-    for band in numba.prange(bands):
-        acc = np.zeros((width, 3), dtype=np.uint32)  # at most 6 x WEIGHT_ONE x 255 < 2^32
-        for r in range(band * height // bands, (band + 1) * height // bands):
-            for s in range(segments.shape[0]):
-                row0, col0 = segments[s, SEG_ROW], segments[s, SEG_COL]
-                seg_h, seg_w = segments[s, SEG_HEIGHT], segments[s, SEG_WIDTH]
-                if r < row0 or r >= row0 + seg_h:
-                    continue
-                base = segments[s, SEG_OFFSET] + (r - row0) * seg_w
-                for c in range(seg_w):  # branch-free: a zero weight adds 0
-                    w = np.uint32(weights[base + c])
-                    for k in range(3):
-                        acc[col0 + c, k] += w * np.uint32(samples[base + c, k])
-            for run in range(columns.shape[0]):
-                for c in range(columns[run, 0], columns[run, 1]):
-                    for k in range(3):
-                        out[r, c, k] = (acc[c, k] + half) // one
-                        acc[c, k] = 0
+    flat = samples.reshape(-1)
+    acc = np.zeros(width * 3, dtype=np.uint32)  # per column and channel; <= 6 x WEIGHT_ONE x 255 < 2^32
+    for r in range(height):
+        for s in range(segments.shape[0]):
+            row0, col0 = segments[s, SEG_ROW], segments[s, SEG_COL]
+            seg_h, seg_w = segments[s, SEG_HEIGHT], segments[s, SEG_WIDTH]
+            if r < row0 or r >= row0 + seg_h:
+                continue
+            base = segments[s, SEG_OFFSET] + (r - row0) * seg_w
+            for c in range(seg_w):  # branch-free: a zero weight adds 0
+                w = np.uint32(weights[base + c])
+                a, i = 3 * (col0 + c), 3 * (base + c)
+                acc[a] += w * np.uint32(flat[i])
+                acc[a + 1] += w * np.uint32(flat[i + 1])
+                acc[a + 2] += w * np.uint32(flat[i + 2])
+        row = out[r].reshape(-1)
+        for run in range(columns.shape[0]):
+            for j in range(3 * columns[run, 0], 3 * columns[run, 1]):
+                row[j] = (acc[j] + half) // one
+                acc[j] = 0
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
