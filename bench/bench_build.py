@@ -5,8 +5,8 @@ All in one process, on the same frames (>= 40 real-size frames, 8 with ``--quick
 1. the floor (``benchlib.StitchFloor``: 6x cv2.imdecode + one cv2.remap per camera over its covered
    columns with the fastest prebuilt maps + one cv2.imencode q95), CPU ms per frame;
 2. one worker's frame, stage by stage as ``stitcher.build`` runs it (read files, decode, remap of the
-   direct segments straight into the panorama, remap of the blend segments into the sample buffer,
-   blend of the shared columns, border rule, encode, labels, HDF5 append), CPU ms per stage, run one
+   DIRECT and BASE segments straight into the panorama, remap of the BUFFERED segments into the sample
+   buffer, blend of the shared columns, border rule, encode, labels, HDF5 append), CPU ms per stage, run one
    after another on this thread (the build overlaps read files and HDF5 append with the rest on a
    reader and a writer thread; their CPU time counts all the same);
 3. whole builds: 1 frame (``--limit 1``), then N frames with 1 worker (in-process) and 2 workers.
@@ -52,7 +52,7 @@ from stitcher.synth import make_nuscenes
 
 TARGET_STITCH, TARGET_BUILD, TARGET_SCALING = 1.1, 1.3, 1.8
 SHARD_SIZE = 8
-STAGES = ("read files", "decode", "remap into panorama", "remap shared columns", "blend", "border rule", "encode",
+STAGES = ("read files", "decode", "remap into panorama", "remap into sample buffer", "blend", "border rule", "encode",
           "labels", "HDF5 append")
 STITCH_STAGES = STAGES[:STAGES.index("encode") + 1]
 
@@ -86,11 +86,11 @@ def frame_stages(source: DataSource, frames: list[FrameRef], cache_dir: Path, sh
             clock.append(time.process_time())
             images = tuple(decode_image_bytes(d, str(p)) for d, p in zip(data, frame.image_paths))
             clock.append(time.process_time())
-            remap_segments(images, table.direct_segments, table.map1, table.map2, pano)
+            remap_segments(images, table.panorama_segments, table.map1, table.map2, pano)
             clock.append(time.process_time())
-            remap_segments(images, table.blend_segments, table.map1, table.map2, samples)
+            remap_segments(images, table.buffered_segments, table.map1, table.map2, samples)
             clock.append(time.process_time())
-            blend_columns(samples, table.weights, table.blend_segments, table.blend_columns, pano)
+            blend_columns(samples, table.weights, *table.blend_segments, table.blend_columns, pano)
             clock.append(time.process_time())
             apply_border_rule(images, pano, table.border_pixels, table.border_starts, table.border_cameras,
                               table.border_x, table.border_y, table.border_weights, table.boxes)

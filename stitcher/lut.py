@@ -40,10 +40,11 @@ from stitcher.remap import (
 )
 
 KERNELS = ("cv2", "numba")
+BUFFERED, BASE, DIRECT = range(3)  # where a segment's samples go (LookupTable.placement)
 TABLE_FORMAT = 2  # bump when the stored arrays or their meaning change: old cache files are ignored
 COARSE_STEP = 8  # columns between the samples that locate each camera's footprint
 MEMORY_CACHE_SIZE = 2  # tables kept per process (~60 MB each at 600 x 9600)
-_NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "direct", "blend_columns",
+_NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "placement", "blend_columns",
                "coverage", "boxes", "border_pixels", "border_starts", "border_cameras", "border_x", "border_y",
                "border_weights")
 
@@ -58,9 +59,10 @@ class LookupTable:
         map1, map2: flat source x and y of all segments' samples, (total,) float32 on cv2's 1/32 pixel
             grid (cv2.remap's CV_32FC1 maps: exactly its fixed-point positions, and the faster map type).
         weights: (total,) uint16 normalised blend weights, WEIGHT_ONE = 1.
-        direct: (n,) bool, True for a segment remapped straight into the panorama (full height, every
-            weight WEIGHT_ONE, no other segment's samples in its columns); the others are blended and
-            come first in the flat arrays.
+        placement: (n,) uint8 per segment, in this order in the flat arrays: BUFFERED (sampled into
+            :meth:`sample_buffer`, then blended), BASE (sampled into the panorama, then blended there:
+            full height, in columns no other BASE segment has) or DIRECT (sampled into the panorama and
+            final: full height, every weight WEIGHT_ONE, no other segment's samples in its columns).
         blend_columns: (m, 2) int64 [start, stop) runs of the panorama columns no direct segment owns.
         coverage: (H, W) uint8 number of cameras that contribute to each panorama pixel.
         boxes: (6, 4) int32 source pixels taps may read (x_lo, y_lo, x_hi, y_hi), the border rule.
@@ -74,7 +76,7 @@ class LookupTable:
     map1: np.ndarray
     map2: np.ndarray
     weights: np.ndarray
-    direct: np.ndarray
+    placement: np.ndarray
     blend_columns: np.ndarray
     coverage: np.ndarray
     boxes: np.ndarray
@@ -100,21 +102,27 @@ class LookupTable:
         object.__setattr__(self, "_scratch", threading.local())
 
     @cached_property
-    def direct_segments(self) -> np.ndarray:
-        """The rows of ``segments`` remapped straight into the panorama."""
-        return self.segments[self.direct]
+    def panorama_segments(self) -> np.ndarray:
+        """The rows of ``segments`` remapped straight into the panorama (BASE and DIRECT)."""
+        return self.segments[self.placement != BUFFERED]
 
     @cached_property
-    def blend_segments(self) -> np.ndarray:
-        """The rows of ``segments`` sampled into :meth:`sample_buffer` and blended; their offsets start at 0."""
-        return self.segments[~self.direct]
+    def buffered_segments(self) -> np.ndarray:
+        """The rows of ``segments`` remapped into :meth:`sample_buffer`; their offsets start at 0."""
+        return self.segments[self.placement == BUFFERED]
+
+    @cached_property
+    def blend_segments(self) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of ``segments`` the blend reads (BUFFERED and BASE), and for each whether from the panorama."""
+        blended = self.placement != DIRECT
+        return self.segments[blended], self.placement[blended] == BASE
 
     def sample_buffer(self) -> np.ndarray:
-        """This thread's (blend samples, 3) uint8 buffer for the blend segments' samples, reused per stitch."""
+        """This thread's (samples, 3) uint8 buffer for the BUFFERED segments' samples, reused per stitch."""
         buffer = getattr(self._scratch, "samples", None)
         if buffer is None:
-            blend = self.blend_segments
-            total = int((blend[:, SEG_HEIGHT] * blend[:, SEG_WIDTH]).sum())
+            buffered = self.buffered_segments
+            total = int((buffered[:, SEG_HEIGHT] * buffered[:, SEG_WIDTH]).sum())
             buffer = self._scratch.samples = np.empty((total, 3), dtype=np.uint8)
         return buffer
 
@@ -137,10 +145,10 @@ class LookupTable:
             raise ValueError(f"out must be a C-contiguous {self.pano_size + (3,)} uint8 array, got "
                              f"{out.dtype} {out.shape}")
         if kernel == "cv2":
-            remap_segments(frames, self.direct_segments, self.map1, self.map2, out)
+            remap_segments(frames, self.panorama_segments, self.map1, self.map2, out)
             samples = self.sample_buffer()
-            remap_segments(frames, self.blend_segments, self.map1, self.map2, samples)
-            blend_columns(samples, self.weights, self.blend_segments, self.blend_columns, out)
+            remap_segments(frames, self.buffered_segments, self.map1, self.map2, samples)
+            blend_columns(samples, self.weights, *self.blend_segments, self.blend_columns, out)
         elif kernel == "numba":
             gather_blend_rows(frames, self.segments, self.map1, self.map2, self.weights, BILINEAR, out)
         else:
@@ -373,31 +381,43 @@ def _sole_columns(win: _Window, weights: np.ndarray, height: int) -> np.ndarray:
 def _segments(windows: list[_Window], fixed: list[np.ndarray], pano_size: tuple[int, int]) -> dict[str, np.ndarray]:
     """Pack the fast-pass samples (normalised weight > 0) of all windows into flat segment arrays.
 
-    The columns a window sees alone over the whole height become *direct* segments, remapped straight
+    The columns a window sees alone over the whole height become DIRECT segments, remapped straight
     into the panorama; its other samples, cut to the columns no window sees alone (the blended
-    columns), become blend segments, stored first so that their samples fill a buffer from offset 0.
+    columns), become blend segments. Of those, full-height ones whose columns no other such segment
+    claimed first (widest first) are BASE segments, also remapped into the panorama and blended there;
+    the rest are BUFFERED, stored first so that their samples fill a buffer from offset 0.
     Consumes ``windows`` and ``fixed`` (emptied as it goes, to keep the peak memory low).
     """
     height, width = pano_size
     sole = np.zeros(width, dtype=bool)
     for win, weights in zip(windows, fixed):
         sole[win.cols] |= _sole_columns(win, weights, height)
-    pieces: list[tuple[bool, int, slice, slice]] = []  # direct?, window, rows and columns inside it
+    pieces: list[tuple[int, int, slice, slice]] = []  # placement, window, rows and columns inside it
     for index, (win, weights) in enumerate(zip(windows, fixed)):
         blended = (weights > 0) & ~sole[win.cols][None, :]
-        pieces += [(False, index, rows, cols) for rows, cols in _blocks(blended)]
-        pieces += [(True, index, slice(0, height), cols) for cols in _runs(_sole_columns(win, weights, height))]
-    pieces.sort(key=lambda piece: piece[0])  # blend segments first (a stable sort keeps window order)
+        pieces += [(BUFFERED, index, rows, cols) for rows, cols in _blocks(blended)]
+        pieces += [(DIRECT, index, slice(0, height), cols) for cols in _runs(_sole_columns(win, weights, height))]
+    claimed = sole.copy()
+    by_width = sorted(range(len(pieces)), key=lambda n: pieces[n][3].start - pieces[n][3].stop)
+    for n in by_width:
+        placement, index, rows, cols = pieces[n]
+        win = windows[index]
+        span = slice(win.cols.start + cols.start, win.cols.start + cols.stop)
+        full_height = win.rows.start + rows.start == 0 and rows.stop - rows.start == height
+        if placement == BUFFERED and full_height and not claimed[span].any():
+            claimed[span] = True
+            pieces[n] = (BASE, index, rows, cols)
+    pieces.sort(key=lambda piece: piece[0])  # buffered, base, direct (a stable sort keeps window order)
     total = sum((rows.stop - rows.start) * (cols.stop - cols.start) for _, _, rows, cols in pieces)
     map1 = np.empty(total, dtype=np.float32)
     map2 = np.empty(total, dtype=np.float32)
     packed = np.empty(total, dtype=np.uint16)
     segments, offset = [], 0
     last_use = {index: n for n, (_, index, _, _) in enumerate(pieces)}
-    for n, (direct, index, rows, cols) in enumerate(pieces):
+    for n, (placement, index, rows, cols) in enumerate(pieces):
         win, weights = windows[index], fixed[index]
         local = weights[rows, cols]
-        keep = np.ones(local.shape, dtype=bool) if direct else (local > 0) & ~sole[win.cols][cols][None, :]
+        keep = np.ones(local.shape, dtype=bool) if placement == DIRECT else (local > 0) & ~sole[win.cols][cols][None, :]
         h, w = keep.shape
         span = slice(offset, offset + h * w)
         # Snapped to the 1/32 grid as cv2.remap snaps them (rounding, int16 saturation), then back to float.
@@ -413,7 +433,7 @@ def _segments(windows: list[_Window], fixed: list[np.ndarray], pano_size: tuple[
     windows.clear()
     fixed.clear()
     return {"segments": np.array(segments, dtype=np.int64).reshape(-1, 6), "map1": map1, "map2": map2,
-            "weights": packed, "direct": np.array([piece[0] for piece in pieces], dtype=bool),
+            "weights": packed, "placement": np.array([piece[0] for piece in pieces], dtype=np.uint8),
             "blend_columns": np.array([(run.start, run.stop) for run in _runs(~sole)], dtype=np.int64).reshape(-1, 2)}
 
 

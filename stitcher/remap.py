@@ -66,14 +66,16 @@ def remap_segments(images: Sequence[np.ndarray], segments: np.ndarray, map1: np.
 
 
 @numba.njit(cache=True, nogil=True)
-def blend_columns(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray, columns: np.ndarray,
-                  out: np.ndarray) -> None:
+def blend_columns(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray, in_panorama: np.ndarray,
+                  columns: np.ndarray, out: np.ndarray) -> None:
     """out[r, c] = round(sum over segments of weight * sample / WEIGHT_ONE) in the column runs ``columns``.
 
     ``columns`` (n, 2) holds [start, stop) runs; only their pixels are written (0 where nothing
-    covers), every other column belongs to a direct segment; the segments lie inside the runs and
-    their samples are indexed by their offsets. One row at a time through an integer accumulator
-    that is reset at the blended columns only. Serial: a build worker runs one thread, and as a
+    covers), every other column belongs to a direct segment; the segments lie inside the runs. A
+    segment's samples are ``samples`` at its offset, or where ``in_panorama`` says so, ``out`` itself
+    at its rectangle (remapped there beforehand; segments marked so never share a column). One row
+    at a time through an integer accumulator that is reset at the blended columns only: a row's
+    samples are all read before it is written. Serial: a build worker runs one thread, and as a
     parallel loop numba compiled it measurably slower on one.
     """
     height, width = out.shape[0], out.shape[1]
@@ -81,19 +83,20 @@ def blend_columns(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray
     flat = samples.reshape(-1)
     acc = np.zeros(width * 3, dtype=np.uint32)  # per column and channel; <= 6 x WEIGHT_ONE x 255 < 2^32
     for r in range(height):
+        row = out[r].reshape(-1)
         for s in range(segments.shape[0]):
             row0, col0 = segments[s, SEG_ROW], segments[s, SEG_COL]
             seg_h, seg_w = segments[s, SEG_HEIGHT], segments[s, SEG_WIDTH]
             if r < row0 or r >= row0 + seg_h:
                 continue
             base = segments[s, SEG_OFFSET] + (r - row0) * seg_w
+            source, start = (row, 3 * col0) if in_panorama[s] else (flat, 3 * base)
             for c in range(seg_w):  # branch-free: a zero weight adds 0
                 w = np.uint32(weights[base + c])
-                a, i = 3 * (col0 + c), 3 * (base + c)
-                acc[a] += w * np.uint32(flat[i])
-                acc[a + 1] += w * np.uint32(flat[i + 1])
-                acc[a + 2] += w * np.uint32(flat[i + 2])
-        row = out[r].reshape(-1)
+                a, i = 3 * (col0 + c), start + 3 * c
+                acc[a] += w * np.uint32(source[i])
+                acc[a + 1] += w * np.uint32(source[i + 1])
+                acc[a + 2] += w * np.uint32(source[i + 2])
         for run in range(columns.shape[0]):
             for j in range(3 * columns[run, 0], 3 * columns[run, 1]):
                 row[j] = (acc[j] + half) // one

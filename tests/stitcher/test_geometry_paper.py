@@ -43,7 +43,7 @@ def test_reproduces_the_authors_panorama(frame_0061, scene_0061, tmp_path):
 def test_the_genuine_frame_equals_the_reference_stitch_bit_for_bit(frame_0061):
     rig, images = frame_0061
     table = get_lookup_table(rig, PaperGeometry())
-    assert table.direct.any() and len(table.border_pixels) > 0  # both fast paths and the border rule run
+    assert len(set(table.placement)) == 3 and len(table.border_pixels) > 0  # every path and the border rule run
     assert np.array_equal(table.stitch(images), reference_stitch(table, images))
 
 

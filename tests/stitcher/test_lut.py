@@ -59,22 +59,26 @@ def test_a_camera_subset_equals_the_reference_stitch(rig, images):
 
 
 @pytest.mark.parametrize("geometry", GEOMETRIES, ids=str)
-def test_direct_segments_own_whole_columns_and_the_rest_is_blended(rig, geometry):
+def test_direct_segments_own_whole_columns_base_segments_share_none_and_the_rest_is_blended(rig, geometry):
     table = lut.build_lookup_table(rig, geometry, pano_size=PANO)
     height, width = table.pano_size
-    owners = np.zeros(width, dtype=np.int64)
-    for _, row, col, h, w, offset in table.direct_segments:
-        assert (row, h) == (0, height)
-        assert np.all(table.weights[offset:offset + h * w] == lut.WEIGHT_ONE)
-        owners[col:col + w] += 1
     blended = np.zeros(width, dtype=bool)
     for start, stop in table.blend_columns:
         blended[start:stop] = True
-    assert np.array_equal(owners, (~blended).astype(np.int64))  # each column: one direct owner or blended
-    for _, _, col, _, w, _ in table.blend_segments:
-        assert blended[col:col + w].all()
-    assert table.direct.any() and not table.direct.all()
-    assert table.blend_segments[:, SEG_OFFSET].max() < table.direct_segments[:, SEG_OFFSET].min()
+    direct_owners, base_owners = np.zeros(width, dtype=np.int64), np.zeros(width, dtype=np.int64)
+    for placement, (_, row, col, h, w, offset) in zip(table.placement, table.segments):
+        if placement == lut.BUFFERED:
+            assert blended[col:col + w].all()
+            continue
+        assert (row, h) == (0, height)
+        if placement == lut.DIRECT:
+            assert np.all(table.weights[offset:offset + h * w] == lut.WEIGHT_ONE)
+        (direct_owners if placement == lut.DIRECT else base_owners)[col:col + w] += 1
+    assert np.array_equal(direct_owners, (~blended).astype(np.int64))  # each column: one direct owner or blended
+    assert base_owners.max() == 1 and not base_owners[~blended].any()
+    assert set(table.placement) == {lut.BUFFERED, lut.BASE, lut.DIRECT}
+    assert np.all(np.diff(table.placement) >= 0)  # buffered first: their samples fill the buffer from 0
+    assert np.all(np.diff(table.segments[:, SEG_OFFSET]) > 0)
 
 
 def test_cv2_remap_writes_a_strided_panorama_view_in_place(images):
