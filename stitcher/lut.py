@@ -43,7 +43,7 @@ KERNELS = ("cv2", "numba")
 BUFFERED, BASE, DIRECT = range(3)  # where a segment's samples go (LookupTable.placement)
 TABLE_FORMAT = 2  # bump when the stored arrays or their meaning change: old cache files are ignored
 COARSE_STEP = 8  # columns between the samples that locate each camera's footprint
-MEMORY_CACHE_SIZE = 2  # tables kept per process (~60 MB each at 600 x 9600)
+MEMORY_CACHE_SIZE = 2  # tables kept per process (~75 MB each at 600 x 9600)
 _NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "placement", "blend_columns",
                "coverage", "boxes", "border_pixels", "border_starts", "border_cameras", "border_x", "border_y",
                "border_weights")
@@ -98,7 +98,7 @@ class LookupTable:
         return len(self.map2)
 
     def __post_init__(self) -> None:
-        # Per-thread sample buffer of the blend segments, allocated on the first stitch and reused.
+        # Per-thread sample buffer of the BUFFERED segments, allocated on the first stitch and reused.
         object.__setattr__(self, "_scratch", threading.local())
 
     @cached_property

@@ -78,16 +78,20 @@ def test_radius_is_part_of_the_fingerprint(radius: float) -> None:
 
 def test_fingerprint_and_cache_names_of_earlier_builds_are_kept() -> None:
     """paper and calibrated at the default radius fingerprint as they did when the geometry was a string,
-    so their OUT folders resume and their cache files are found."""
+    so their OUT folders resume, and their cache files are named as before up to the table format."""
     all_six = CameraSubset.parse(None, NUSCENES_CAMERAS)  # --cameras left out
     for geometry in (PaperGeometry(), CalibratedGeometry()):
         assert BuildOptions(geometry=geometry).content()["geometry"] == geometry.name
         assert "sphere_radius_m" not in BuildOptions(geometry=geometry).content()
         assert BuildOptions(geometry=geometry, cameras=all_six).content() == BuildOptions(geometry=geometry).content()
+    # The names stay but for the table format at the end: format-1 files (segments with fixed-point maps,
+    # blended through one buffer) are not read as the current layout, they are rebuilt.
+    assert lut.TABLE_FORMAT >= 2
+    version = f"-v{lut.TABLE_FORMAT}.npz"
     key = ("0123456789abcdef", CalibratedGeometry(), (600, 9600), None)  # None: every camera
-    assert lut._cache_name(key) == "calibrated-0123456789abcdef-600x9600-r50m-v1.npz"
-    assert lut._cache_name(("f", PaperGeometry(), (60, 960), None)) == "paper-f-60x960-v1.npz"
-    assert lut._cache_name(("f", CalibratedGeometry(math.inf), (60, 960), None)) == "calibrated-f-60x960-inf-v1.npz"
+    assert lut._cache_name(key) == "calibrated-0123456789abcdef-600x9600-r50m" + version
+    assert lut._cache_name(("f", PaperGeometry(), (60, 960), None)) == "paper-f-60x960" + version
+    assert lut._cache_name(("f", CalibratedGeometry(math.inf), (60, 960), None)) == "calibrated-f-60x960-inf" + version
 
 
 def test_build_options_take_a_geometry_object_only() -> None:
