@@ -44,7 +44,7 @@ from stitcher.build import BuildOptions, prepare_build, run_build
 from stitcher.codec import decode_image_bytes, encode_panorama
 from stitcher.geometry import PaperGeometry
 from stitcher.lut import get_lookup_table
-from stitcher.remap import apply_border_rule, blend_columns, remap_segments
+from stitcher.remap import apply_border_rule, blend_cells, remap_segments
 from stitcher.shards import ShardWriter
 from stitcher.sources.base import DataSource, FrameRef
 from stitcher.sources.nuscenes import NuScenesSource
@@ -90,7 +90,7 @@ def frame_stages(source: DataSource, frames: list[FrameRef], cache_dir: Path, sh
             clock.append(time.process_time())
             remap_segments(images, table.buffered_segments, table.map1, table.map2, samples)
             clock.append(time.process_time())
-            blend_columns(samples, table.weights, *table.blend_segments, table.blend_columns, pano)
+            blend_cells(samples, table.weights, *table.blend_segments, *table.blend_cells, pano)
             clock.append(time.process_time())
             apply_border_rule(images, pano, table.border_pixels, table.border_starts, table.border_cameras,
                               table.border_x, table.border_y, table.border_weights, table.boxes)

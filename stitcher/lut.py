@@ -35,8 +35,8 @@ from stitcher.errors import CalibrationError, DataError
 from stitcher.geometry import Geometry
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, CameraSampling
 from stitcher.remap import (
-    BILINEAR, SEG_HEIGHT, SEG_WIDTH, SUBPIXEL, WEIGHT_ONE, apply_border_rule, blend_columns, gather_blend_rows,
-    remap_segments,
+    BILINEAR, SEG_COL, SEG_HEIGHT, SEG_ROW, SEG_WIDTH, SUBPIXEL, WEIGHT_ONE, apply_border_rule, blend_cells,
+    gather_blend_rows, remap_segments,
 )
 
 KERNELS = ("cv2", "numba")
@@ -117,6 +117,13 @@ class LookupTable:
         blended = self.placement != DIRECT
         return self.segments[blended], self.placement[blended] == BASE
 
+    @cached_property
+    def blend_cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """The blended columns cut into cells, rectangles with the same blend segments throughout:
+        (n, 6) int64 cells (stitcher.remap.CELL_*) and their members, indices into :attr:`blend_segments`."""
+        segments, in_panorama = self.blend_segments
+        return _cells(segments, in_panorama, self.blend_columns, self.pano_size[0])
+
     def sample_buffer(self) -> np.ndarray:
         """This thread's (samples, 3) uint8 buffer for the BUFFERED segments' samples, reused per stitch."""
         buffer = getattr(self._scratch, "samples", None)
@@ -148,7 +155,7 @@ class LookupTable:
             remap_segments(frames, self.panorama_segments, self.map1, self.map2, out)
             samples = self.sample_buffer()
             remap_segments(frames, self.buffered_segments, self.map1, self.map2, samples)
-            blend_columns(samples, self.weights, *self.blend_segments, self.blend_columns, out)
+            blend_cells(samples, self.weights, *self.blend_segments, *self.blend_cells, out)
         elif kernel == "numba":
             gather_blend_rows(frames, self.segments, self.map1, self.map2, self.weights, BILINEAR, out)
         else:
@@ -186,6 +193,31 @@ class LookupTable:
                                 f"calibration is for {width}x{height}")
             checked.append(np.ascontiguousarray(image))
         return checked
+
+
+def _cuts(lo: int, hi: int, edges: np.ndarray) -> np.ndarray:
+    """``lo``, ``hi`` and the ``edges`` strictly between them, sorted and unique: where [lo, hi) is cut."""
+    return np.unique(np.concatenate([[lo, hi], edges[(edges > lo) & (edges < hi)]]))
+
+
+def _cells(segments: np.ndarray, in_panorama: np.ndarray, columns: np.ndarray,
+           height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cut the column runs ``columns`` at every segment edge into cells covered by the same segments
+    throughout (the segment in the panorama listed first): see :func:`stitcher.remap.blend_cells`."""
+    rows = segments[:, SEG_ROW], segments[:, SEG_ROW] + segments[:, SEG_HEIGHT]
+    cols = segments[:, SEG_COL], segments[:, SEG_COL] + segments[:, SEG_WIDTH]
+    cells, members = [], []
+    for start, stop in columns:
+        col_cuts = _cuts(start, stop, np.concatenate(cols))
+        for col0, col1 in zip(col_cuts[:-1], col_cuts[1:]):
+            across = (cols[0] <= col0) & (col1 <= cols[1])
+            row_cuts = _cuts(0, height, np.concatenate([rows[0][across], rows[1][across]]))
+            for row0, row1 in zip(row_cuts[:-1], row_cuts[1:]):
+                here = np.flatnonzero(across & (rows[0] <= row0) & (row1 <= rows[1]))
+                here = here[np.argsort(~in_panorama[here], kind="stable")]
+                cells.append((row0, row1 - row0, col0, col1 - col0, len(members), len(here)))
+                members += here.tolist()
+    return np.array(cells, dtype=np.int64).reshape(-1, 6), np.array(members, dtype=np.int64)
 
 
 # ---- building -------------------------------------------------------------------------------------

@@ -8,8 +8,10 @@ constant. A panorama pixel is round(sum of weight x sample / WEIGHT_ONE), 0 wher
 contributes; a weight of WEIGHT_ONE gives the sample itself. Two interchangeable kernels compute it:
 
 - ``cv2``: a *direct* segment (full height, every weight WEIGHT_ONE: the columns one camera sees
-  alone) is ``cv2.remap``-ed straight into its panorama rectangle; the other segments are remapped
-  into a small sample buffer and a numba pass blends the columns they cover (:func:`blend_columns`);
+  alone) is ``cv2.remap``-ed straight into its panorama rectangle, and so is one *base* segment per
+  shared column run; the other segments are remapped into a small sample buffer, and a numba pass
+  blends the shared columns cell by cell (:func:`blend_cells`: rectangles the same segments cover, most
+  of them two cameras, the base one blended in place in a single vectorised pass);
 - ``numba``: one fused numba pass that gathers, interpolates and blends (no sample buffer).
 
 Pixels whose result depends on pixel values (the authors' border rule, see
@@ -65,42 +67,78 @@ def remap_segments(images: Sequence[np.ndarray], segments: np.ndarray, map1: np.
                   cv2.INTER_LINEAR, dst=target, borderMode=cv2.BORDER_REPLICATE)
 
 
-@numba.njit(cache=True, nogil=True)
-def blend_columns(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray, in_panorama: np.ndarray,
-                  columns: np.ndarray, out: np.ndarray) -> None:
-    """out[r, c] = round(sum over segments of weight * sample / WEIGHT_ONE) in the column runs ``columns``.
+# Blend cell layout: first panorama row, rows, first column, columns, first member, members.
+CELL_ROW, CELL_HEIGHT, CELL_COL, CELL_WIDTH, CELL_FIRST, CELL_COUNT = range(6)
+_HALF, _ONE = np.uint32(WEIGHT_ONE // 2), np.uint32(WEIGHT_ONE)
 
-    ``columns`` (n, 2) holds [start, stop) runs; only their pixels are written (0 where nothing
-    covers), every other column belongs to a direct segment; the segments lie inside the runs. A
-    segment's samples are ``samples`` at its offset, or where ``in_panorama`` says so, ``out`` itself
-    at its rectangle (remapped there beforehand; segments marked so never share a column). One row
-    at a time through an integer accumulator that is reset at the blended columns only: a row's
-    samples are all read before it is written. Serial: a build worker runs one thread, and as a
-    parallel loop numba compiled it measurably slower on one.
+
+@numba.njit(cache=True, nogil=True)
+def blend_cells(samples: np.ndarray, weights: np.ndarray, segments: np.ndarray, in_panorama: np.ndarray,
+                cells: np.ndarray, members: np.ndarray, out: np.ndarray) -> None:
+    """out = round(sum over segments of weight * sample / WEIGHT_ONE) over every pixel of ``cells``.
+
+    A cell is a panorama rectangle covered by the same segments throughout, ``members[first:first +
+    count]`` (indices into ``segments``, the one in the panorama first); every pixel of the cells is
+    written (0 where no segment covers). A segment's samples are ``samples`` at its offset, or where
+    ``in_panorama`` says so, ``out`` itself at its rectangle (remapped there beforehand; at most one
+    such segment per cell). One row of a cell at a time, in a few contiguous passes that LLVM
+    vectorises: the common cell of two cameras, the panorama one first, in one pass in place. Serial:
+    a build worker runs one thread, and a parallel loop compiles measurably slower on one.
     """
-    height, width = out.shape[0], out.shape[1]
-    half, one = np.uint32(WEIGHT_ONE // 2), np.uint32(WEIGHT_ONE)
     flat = samples.reshape(-1)
-    acc = np.zeros(width * 3, dtype=np.uint32)  # per column and channel; <= 6 x WEIGHT_ONE x 255 < 2^32
-    for r in range(height):
-        row = out[r].reshape(-1)
-        for s in range(segments.shape[0]):
-            row0, col0 = segments[s, SEG_ROW], segments[s, SEG_COL]
-            seg_h, seg_w = segments[s, SEG_HEIGHT], segments[s, SEG_WIDTH]
-            if r < row0 or r >= row0 + seg_h:
-                continue
-            base = segments[s, SEG_OFFSET] + (r - row0) * seg_w
-            source, start = (row, 3 * col0) if in_panorama[s] else (flat, 3 * base)
-            for c in range(seg_w):  # branch-free: a zero weight adds 0
-                w = np.uint32(weights[base + c])
-                a, i = 3 * (col0 + c), start + 3 * c
-                acc[a] += w * np.uint32(source[i])
-                acc[a + 1] += w * np.uint32(source[i + 1])
-                acc[a + 2] += w * np.uint32(source[i + 2])
-        for run in range(columns.shape[0]):
-            for j in range(3 * columns[run, 0], 3 * columns[run, 1]):
-                row[j] = (acc[j] + half) // one
-                acc[j] = 0
+    acc = np.empty(3 * out.shape[1], dtype=np.uint32)  # <= 6 x WEIGHT_ONE x 255 + WEIGHT_ONE / 2 < 2^32
+    for cell in range(cells.shape[0]):
+        row0, col0, cols = cells[cell, CELL_ROW], cells[cell, CELL_COL], cells[cell, CELL_WIDTH]
+        first, count = cells[cell, CELL_FIRST], cells[cell, CELL_COUNT]
+        for r in range(row0, row0 + cells[cell, CELL_HEIGHT]):
+            target = out[r].reshape(-1)[3 * col0:3 * (col0 + cols)]
+            if count == 0:
+                target[:] = 0
+            elif count == 2 and in_panorama[members[first]]:
+                own, _ = _member_row(flat, weights, segments, in_panorama, members[first], r, col0, target)
+                other, source = _member_row(flat, weights, segments, in_panorama, members[first + 1], r, col0, target)
+                _blend_pair_in_place(target, own, other, source)
+            else:
+                for m in range(count):
+                    weight, source = _member_row(flat, weights, segments, in_panorama, members[first + m], r, col0,
+                                                 target)
+                    _accumulate(acc, weight, source, m == 0, m == count - 1, target)
+
+
+@numba.njit(cache=True, nogil=True)
+def _member_row(flat: np.ndarray, weights: np.ndarray, segments: np.ndarray, in_panorama: np.ndarray, s: int,
+                r: int, col0: int, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Segment ``s``'s weights and samples under ``target`` (panorama row ``r`` from column ``col0``):
+    its part of the flat sample buffer, or ``target`` itself for a segment remapped into the panorama."""
+    cols = target.shape[0] // 3
+    i = segments[s, SEG_OFFSET] + (r - segments[s, SEG_ROW]) * segments[s, SEG_WIDTH] + col0 - segments[s, SEG_COL]
+    return weights[i:i + cols], (target if in_panorama[s] else flat[3 * i:3 * (i + cols)])
+
+
+@numba.njit(cache=True, nogil=True)
+def _blend_pair_in_place(target: np.ndarray, own: np.ndarray, other: np.ndarray, source: np.ndarray) -> None:
+    """target = round((own * target + other * source) / WEIGHT_ONE), pixel by pixel (3 channels each)."""
+    for c in range(own.shape[0]):
+        a, b = np.uint32(own[c]), np.uint32(other[c])
+        for k in range(3):
+            j = 3 * c + k
+            target[j] = np.uint32(a * np.uint32(target[j]) + b * np.uint32(source[j]) + _HALF) // _ONE
+
+
+@numba.njit(cache=True, nogil=True)
+def _accumulate(acc: np.ndarray, weights: np.ndarray, source: np.ndarray, first: bool, last: bool,
+                target: np.ndarray) -> None:
+    """One segment's weighted samples added to ``acc`` (started at WEIGHT_ONE / 2 by the first), the last
+    one rounding the sums into ``target`` (uint32 narrowing lets LLVM divide in vector lanes)."""
+    for c in range(weights.shape[0]):
+        w = np.uint32(weights[c])
+        for k in range(3):
+            j = 3 * c + k
+            total = np.uint32((_HALF if first else acc[j]) + w * np.uint32(source[j]))
+            if last:
+                target[j] = total // _ONE
+            else:
+                acc[j] = total
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)

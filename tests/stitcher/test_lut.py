@@ -14,7 +14,7 @@ from stitcher.camera_subset import CameraSubset
 from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.errors import CalibrationError, DataError
 from stitcher.geometry import CalibratedGeometry, PaperGeometry
-from stitcher.remap import SEG_OFFSET
+from stitcher.remap import SEG_OFFSET, WEIGHT_ONE, blend_cells
 from stitcher.synth.rig import nuscenes_rig
 from tests.support import reference_stitch
 
@@ -80,6 +80,29 @@ def test_direct_segments_own_whole_columns_base_segments_share_none_and_the_rest
     assert np.all(np.diff(table.placement) >= 0)  # buffered first: their samples fill the buffer from 0
     assert np.all(np.diff(table.segments[:, SEG_OFFSET]) > 0)
 
+
+
+def test_blend_cells_sums_any_overlap_of_segments():
+    """Cells of 0 to 4 segments, with and without the one in the panorama, round the plain weighted sum."""
+    height, width, columns = 5, 12, np.array([[2, 10]])
+    rects = [(0, 2, 5, 7), (1, 4, 3, 5), (2, 3, 3, 3), (0, 2, 5, 6)]  # row, col, rows, cols; the last in the panorama
+    offsets = np.cumsum([0] + [h * w for _, _, h, w in rects])
+    segments = np.array([(0, *rect, offset) for rect, offset in zip(rects, offsets)], dtype=np.int64)
+    in_panorama = np.array([False, False, False, True])
+    rng = np.random.default_rng(3)
+    weights = rng.integers(0, WEIGHT_ONE + 1, offsets[-1]).astype(np.uint16)
+    samples = rng.integers(0, 256, (offsets[-2], 3), dtype=np.uint8)
+    out = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    total = np.zeros((height, width, 3), dtype=np.int64)
+    for (_, row, col, h, w, offset), panorama in zip(segments, in_panorama):
+        sample = out[row:row + h, col:col + w] if panorama else samples[offset:offset + h * w].reshape(h, w, 3)
+        total[row:row + h, col:col + w] += weights[offset:offset + h * w].reshape(h, w, 1) * sample.astype(np.int64)
+    expected = out.copy()
+    expected[:, 2:10] = (total[:, 2:10] + WEIGHT_ONE // 2) // WEIGHT_ONE
+    cells, members = lut._cells(segments, in_panorama, columns, height)
+    assert set(cells[:, 5]) == {0, 1, 2, 3, 4}
+    blend_cells(samples, weights, segments, in_panorama, cells, members, out)
+    assert np.array_equal(out, expected)
 
 def test_cv2_remap_writes_a_strided_panorama_view_in_place(images):
     """The direct segments rely on it: dst= a column slice of the panorama is filled, not copied."""
