@@ -41,9 +41,9 @@ from stitcher.remap import (
 
 KERNELS = ("cv2", "numba")
 BUFFERED, BASE, DIRECT = range(3)  # where a segment's samples go (LookupTable.placement)
-TABLE_FORMAT = 2  # bump when the stored arrays or their meaning change: old cache files are ignored
+TABLE_FORMAT = 3  # bump when the stored arrays or their meaning change: old cache files are ignored
 COARSE_STEP = 8  # columns between the samples that locate each camera's footprint
-MEMORY_CACHE_SIZE = 2  # tables kept per process (~75 MB each at 600 x 9600)
+MEMORY_CACHE_SIZE = 2  # tables kept per process (~60 MB each at 600 x 9600)
 _NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "placement", "blend_columns",
                "coverage", "boxes", "border_pixels", "border_starts", "border_cameras", "border_x", "border_y",
                "border_weights")
@@ -56,8 +56,9 @@ class LookupTable:
     Attributes:
         names: camera names, C1..C6 (for error messages); sizes: (6, 2) image width, height.
         segments: (n, 6) int64 rows of camera, first row, first column, rows, columns, offset.
-        map1, map2: flat source x and y of all segments' samples, (total,) float32 on cv2's 1/32 pixel
-            grid (cv2.remap's CV_32FC1 maps: exactly its fixed-point positions, and the faster map type).
+        map1, map2: flat cv2 fixed-point sampling maps of all segments' samples, what ``cv2.convertMaps``
+            makes (CV_16SC2 (total, 2) int16 source x0, y0; CV_16UC1 (total,) uint16 1/32 pixel fraction
+            index): the positions cv2.remap snaps float maps to, and the faster map type (no conversion).
         weights: (total,) uint16 normalised blend weights, WEIGHT_ONE = 1.
         placement: (n,) uint8 per segment, in this order in the flat arrays: BUFFERED (sampled into
             :meth:`sample_buffer`, then blended), BASE (sampled into the panorama, then blended there:
@@ -441,8 +442,8 @@ def _segments(windows: list[_Window], fixed: list[np.ndarray], pano_size: tuple[
             pieces[n] = (BASE, index, rows, cols)
     pieces.sort(key=lambda piece: piece[0])  # buffered, base, direct (a stable sort keeps window order)
     total = sum((rows.stop - rows.start) * (cols.stop - cols.start) for _, _, rows, cols in pieces)
-    map1 = np.empty(total, dtype=np.float32)
-    map2 = np.empty(total, dtype=np.float32)
+    map1 = np.empty((total, 2), dtype=np.int16)
+    map2 = np.empty(total, dtype=np.uint16)
     packed = np.empty(total, dtype=np.uint16)
     segments, offset = [], 0
     last_use = {index: n for n, (_, index, _, _) in enumerate(pieces)}
@@ -452,11 +453,9 @@ def _segments(windows: list[_Window], fixed: list[np.ndarray], pano_size: tuple[
         keep = np.ones(local.shape, dtype=bool) if placement == DIRECT else (local > 0) & ~sole[win.cols][cols][None, :]
         h, w = keep.shape
         span = slice(offset, offset + h * w)
-        # Snapped to the 1/32 grid as cv2.remap snaps them (rounding, int16 saturation), then back to float.
-        fixed_point = cv2.convertMaps(np.where(keep, win.x[rows, cols], 0), np.where(keep, win.y[rows, cols], 0),
-                                      cv2.CV_16SC2)
-        snapped_x, snapped_y = cv2.convertMaps(*fixed_point, cv2.CV_32FC1)
-        map1[span], map2[span] = snapped_x.reshape(-1), snapped_y.reshape(-1)
+        xy, fraction = cv2.convertMaps(np.where(keep, win.x[rows, cols], 0), np.where(keep, win.y[rows, cols], 0),
+                                       cv2.CV_16SC2)  # as cv2.remap snaps float maps: rounding, int16 saturation
+        map1[span], map2[span] = xy.reshape(-1, 2), fraction.reshape(-1)
         packed[span] = np.where(keep, local, 0).reshape(-1)
         segments.append((win.camera, win.rows.start + rows.start, win.cols.start + cols.start, h, w, offset))
         offset += h * w

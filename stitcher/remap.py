@@ -1,11 +1,12 @@
 """Per-frame stitching kernels: bilinear sampling of the six images through a lookup table + blend.
 
-A table stores, per camera segment (a panorama rectangle the camera covers), the source position of
-every sample (``map1`` x, ``map2`` y, float32 on cv2.remap's 1/32 pixel grid, so cv2's fixed-point
-arithmetic is exact) and blend weights in units of 1/``WEIGHT_ONE``. ``WEIGHT_ONE`` = 65520 is
-divisible by 1..6, so the plain average of up to six cameras is exact and a constant colour stays
-constant. A panorama pixel is round(sum of weight x sample / WEIGHT_ONE), 0 where no camera
-contributes; a weight of WEIGHT_ONE gives the sample itself. Two interchangeable kernels compute it:
+A table stores, per camera segment (a panorama rectangle the camera covers), OpenCV fixed-point
+sampling maps (``map1`` int16 (x0, y0), ``map2`` uint16 fraction index in 1/32 pixel, what
+``cv2.convertMaps`` makes, which cv2.remap reads without converting) and blend weights in units of
+1/``WEIGHT_ONE``. ``WEIGHT_ONE`` = 65520 is divisible by 1..6, so the plain average of up to six
+cameras is exact and a constant colour stays constant. A panorama pixel is round(sum of weight x
+sample / WEIGHT_ONE), 0 where no camera contributes; a weight of WEIGHT_ONE gives the sample itself.
+Two interchangeable kernels compute it:
 
 - ``cv2``: a *direct* segment (full height, every weight WEIGHT_ONE: the columns one camera sees
   alone) is ``cv2.remap``-ed straight into its panorama rectangle, and so is one *base* segment per
@@ -63,7 +64,7 @@ def remap_segments(images: Sequence[np.ndarray], segments: np.ndarray, map1: np.
     for cam, row, col, height, width, offset in segments:
         span = slice(offset, offset + height * width)
         target = dst[row:row + height, col:col + width] if into_panorama else dst[span].reshape(height, width, 3)
-        cv2.remap(images[cam], map1[span].reshape(height, width), map2[span].reshape(height, width),
+        cv2.remap(images[cam], map1[span].reshape(height, width, 2), map2[span].reshape(height, width),
                   cv2.INTER_LINEAR, dst=target, borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -162,11 +163,10 @@ def gather_blend_rows(images: tuple, segments: np.ndarray, map1: np.ndarray, map
                 w = np.int32(weights[i])
                 if not w:
                     continue
-                qx, qy = np.int64(map1[i] * SUBPIXEL), np.int64(map2[i] * SUBPIXEL)  # exact: on the grid
-                x0, y0 = qx >> _SUBPIXEL_BITS, qy >> _SUBPIXEL_BITS  # floor, as cv2's X >> INTER_BITS
+                x0, y0 = np.int64(map1[i, 0]), np.int64(map1[i, 1])
                 xa, xb = min(max(x0, 0), last_x), min(max(x0 + 1, 0), last_x)
                 ya, yb = min(max(y0, 0), last_y), min(max(y0 + 1, 0), last_y)
-                f = (qy & (SUBPIXEL - 1)) * SUBPIXEL + (qx & (SUBPIXEL - 1))
+                f = map2[i]
                 c00, c01, c10, c11 = coef[f, 0], coef[f, 1], coef[f, 2], coef[f, 3]
                 for k in range(3):
                     v = (c00 * np.int32(image[ya, xa, k]) + c01 * np.int32(image[ya, xb, k])

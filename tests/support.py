@@ -219,7 +219,7 @@ def reference_stitch(table: LookupTable, images: list[np.ndarray]) -> np.ndarray
     total = np.zeros((*table.pano_size, 3), dtype=np.int64)
     for cam, row, col, height, width, offset in table.segments:
         span = slice(offset, offset + height * width)
-        sample = cv2.remap(images[cam], table.map1[span].reshape(height, width),
+        sample = cv2.remap(images[cam], table.map1[span].reshape(height, width, 2),
                            table.map2[span].reshape(height, width), cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
         total[row:row + height, col:col + width] += table.weights[span].reshape(height, width, 1).astype(np.int64) * sample
