@@ -166,9 +166,10 @@ class LookupTable:
                               self.border_x, self.border_y, self.border_weights, self.boxes)
         return out
 
-    @property
+    @cached_property
     def used_cameras(self) -> frozenset[int]:
-        """Indices of the cameras the table samples; the others' images may be None."""
+        """Indices of the cameras the table samples; the others' images may be None (once per table:
+        the border cameras are thousands of entries, checked on every stitch)."""
         return frozenset(self.segments[:, 0].tolist()) | frozenset(self.border_cameras.tolist())
 
     def _checked(self, images: Sequence[np.ndarray | None]) -> list[np.ndarray]:
