@@ -1,7 +1,11 @@
 """Import speed of ``onebev-import dataset`` on release-shaped folders, against reading the files.
 
 The import keeps the release's JPEG bytes (header check only) and casts its h5 labels, so its floor
-is reading the two files of a frame; a check by full decoding is shown for contrast. Files are read
+is reading the two files of a frame; a check by full decoding is shown for contrast. The step rows
+take a frame apart: panorama check, labels (inflated by ``stitcher.h5deflate`` with zlib-ng, or zlib
+where it is missing: the row names which), and the shard write (HDF5 append with gzip-1 labels, then
+the commit's sha256 of the whole file and fsync, per frame; the sha256 alone is shown below it, as it
+bounds what one worker can reach on a CPU without SHA instructions). Files are read
 once before timing (a warm page cache, as a second pass over a local copy sees). Panoramas are
 1.2 MB like the real ones; labels are gzip-9 int64 (NuScenes-360, 6 classes) or int32 (DeepAccident-360,
 17 classes) h5 files, as the authors' tools write them.
@@ -25,6 +29,7 @@ worker reaches on a core of its own. "load" is the 1-minute load average when th
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import tempfile
 import time
@@ -37,6 +42,8 @@ import numpy as np
 from bench_build import one_thread, print_table, timed_build
 from benchlib import load_average
 
+from stitcher.h5deflate import INFLATER
+from stitcher.shards import ShardWriter
 from stitcher.sources.release import LABEL_DATASET, ReleaseSource
 from stitcher.synth.release import make_release, release_panorama
 
@@ -73,6 +80,26 @@ def h5py_labels(path: str) -> np.ndarray:
     return labels.astype(np.uint8)
 
 
+def shard_ms(source: ReleaseSource, frames: list, path: Path) -> float:
+    """Wall ms per frame of writing ``frames`` (read beforehand) to one shard and committing it."""
+    inputs = [(source.panorama(frame), source.labels(frame)) for frame in frames]
+    start = time.perf_counter()
+    with ShardWriter(path, dataset=source.dataset, split="train", classes=list(source.classes)) as writer:
+        for frame, (pano, bev) in zip(frames, inputs):
+            writer.append(pano=pano, bev=bev, frame_id=frame.frame_id, scene=frame.scene, timestamp=frame.timestamp)
+        writer.commit()
+    return (time.perf_counter() - start) / len(frames) * 1000.0
+
+
+def sha256_ms(source: ReleaseSource, frames: list) -> float:
+    """Wall ms per frame of hashing its panorama and uint8 labels: what the manifest's shard checksum costs."""
+    inputs = [source.panorama(frame) + source.labels(frame).tobytes() for frame in frames]
+    start = time.perf_counter()
+    for data in inputs:
+        hashlib.sha256(data).digest()
+    return (time.perf_counter() - start) / len(frames) * 1000.0
+
+
 class H5pyLabels(ReleaseSource):
     """The baseline: the same release with its labels read by h5py (errors are not the importer's)."""
 
@@ -102,9 +129,11 @@ def dataset_rows(dataset: str, frames: int, panoramas: list[bytes], tmp: Path) -
         floor = per_frame_ms(planned, read_files)
         row("read files", len(planned), floor)
         row("panorama: read + header check", len(planned), per_frame_ms(planned, source.panorama))
-        row("labels: read + check + uint8 (zlib)", len(planned), per_frame_ms(planned, source.labels))
+        row(f"labels: read + check + uint8 ({INFLATER})", len(planned), per_frame_ms(planned, source.labels))
         row("labels: read + check + uint8 (h5py)", len(planned), per_frame_ms(planned, baseline.labels))
         row("panorama: full decode (not done)", 16, per_frame_ms(planned[:16], decode_check))
+        row("shard: append + commit (sha256, fsync)", len(planned), shard_ms(source, planned, tmp / f"{dataset}.h5"))
+        row("  of which sha256 of the frame's bytes", len(planned), sha256_ms(source, planned))
         base = timed_build(baseline, tmp / f"{dataset}-0", tmp / "cache", workers=1, shard_size=SHARD_SIZE)
         row("import, 1 worker, steady, h5py labels", base["frames"], 1000 / base["steady_fps"],
             base_fps=base["steady_fps"], cpu_ms=base["steady_cpu_ms"])

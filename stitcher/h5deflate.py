@@ -3,8 +3,9 @@
 The authors' label files hold ~100 small gzip-9 chunks each (h5py's automatic chunking); reading them
 through h5py is slower than inflating them here (bench/bench_import.py, label rows). For the common
 layout (chunked, deflate the only filter, every chunk written) only the chunk index is read through
-h5py; the file's bytes are then read at once and each chunk inflated by ``zlib.decompress`` (which also
-releases the GIL), giving h5py's array. Any other layout (contiguous, shuffle or another filter,
+h5py; the file's bytes are then read at once and each chunk inflated by zlib-ng (3-4x faster than zlib
+on these streams; plain ``zlib`` where the ``zlib-ng`` package is not installed: a deflate stream has one
+decoding, so both give h5py's array, and both release the GIL). Any other layout (contiguous, shuffle or another filter,
 unwritten chunks) is left to h5py: the caller reads it the normal way when :func:`deflate_layout`
 returns None.
 """
@@ -13,12 +14,20 @@ from __future__ import annotations
 
 import functools
 import math
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
+
+try:
+    from zlib_ng import zlib_ng as _zlib
+
+    INFLATER = "zlib-ng"
+except ImportError:  # e.g. a GPU machine set up without it: same arrays, slower
+    import zlib as _zlib
+
+    INFLATER = "zlib"
 
 # Bit 0 of a chunk's filter mask set: HDF5 skipped the (optional) deflate filter and stored it raw.
 _DEFLATE_SKIPPED = 1
@@ -66,8 +75,8 @@ def inflate(path: str | Path, layout: DeflateLayout) -> np.ndarray:
         if len(stored) != size:
             raise ValueError(f"chunk at byte {offset} is cut ({len(stored)} of {size} bytes in the file)")
         try:
-            raw = stored if mask & _DEFLATE_SKIPPED else zlib.decompress(stored)
-        except zlib.error as error:
+            raw = stored if mask & _DEFLATE_SKIPPED else _zlib.decompress(stored)
+        except _zlib.error as error:
             raise ValueError(f"chunk at byte {offset} is not deflate data ({error})") from None
         if len(raw) != chunk_bytes:
             raise ValueError(f"chunk at byte {offset} holds {len(raw)} bytes, expected {chunk_bytes}")

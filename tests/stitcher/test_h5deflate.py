@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import zlib
+
 import h5py
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from stitcher import h5deflate
 from stitcher.h5deflate import deflate_layout, inflate
 from stitcher.sources.release import LABEL_DATASET
 from stitcher.synth.release import release_labels, write_release_labels
@@ -35,14 +38,22 @@ def test_any_deflate_only_dataset_reads_as_h5py_reads_it(tmp_path, shape, dtype,
     assert layout is not None and got.dtype == expected.dtype and np.array_equal(got, expected)
 
 
+@pytest.mark.parametrize("inflater", ["installed", "zlib"])
 @pytest.mark.parametrize("classes, dtype", [(6, np.int64), (17, np.int32)])
-def test_the_authors_label_files_read_as_h5py_reads_them(tmp_path, classes, dtype):
+def test_the_authors_label_files_read_as_h5py_reads_them(tmp_path, monkeypatch, classes, dtype, inflater):
+    if inflater == "zlib":  # as where the zlib-ng package is missing
+        monkeypatch.setattr(h5deflate, "_zlib", zlib)
     path = tmp_path / "labels.h5"
     write_release_labels(path, release_labels(np.random.default_rng(classes), classes, dtype))
     with h5py.File(path, "r") as file:
         expected, layout = file[LABEL_DATASET][()], deflate_layout(file[LABEL_DATASET])
     assert layout is not None and len(layout.chunks) > 1  # h5py's automatic chunks, as the authors' files have
     assert np.array_equal(inflate(path, layout), expected)
+
+
+def test_the_faster_inflater_is_installed():
+    """zlib-ng is a dependency: without it imports run at zlib's speed (bench/bench_import.py)."""
+    assert h5deflate.INFLATER == "zlib-ng"
 
 
 @pytest.mark.parametrize("options", [
