@@ -9,7 +9,9 @@ All in one process, on the same frames (>= 40 real-size frames, 8 with ``--quick
    buffer, blend of the shared columns, border rule, encode, labels, HDF5 append), CPU ms per stage, run one
    after another on this thread (the build overlaps read files and HDF5 append with the rest on a
    reader and a writer thread; their CPU time counts all the same);
-3. whole builds: 1 frame (``--limit 1``), then N frames with 1 worker (in-process) and 2 workers.
+3. whole builds: 1 frame (``--limit 1``), then N frames with 1 worker (in-process) and 2 workers;
+4. the machine's own ceiling for 2 workers: the floor run in 2 processes at once (each on one thread, 16
+   frames) against 1 process alone, total frames/s over frames/s.
 
 Columns: "CPU ms/frame" is this process's CPU time per frame (one thread, so other jobs on the machine
 inflate it less than wall time); "share" divides a stage's CPU ms by the 1-worker build's steady CPU
@@ -29,10 +31,13 @@ over tens of thousands of frames.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from multiprocessing.queues import Queue
+from multiprocessing.synchronize import Barrier
 from pathlib import Path
 
 import cv2
@@ -41,6 +46,7 @@ import numpy as np
 from benchlib import StitchFloor, load_average
 
 from stitcher.build import BuildOptions, prepare_build, run_build
+from stitcher.camera import Rig
 from stitcher.codec import decode_image_bytes, encode_panorama
 from stitcher.geometry import PaperGeometry
 from stitcher.lut import get_lookup_table
@@ -52,6 +58,7 @@ from stitcher.synth import make_nuscenes
 
 TARGET_STITCH, TARGET_BUILD, TARGET_SCALING = 1.1, 1.3, 1.8
 SHARD_SIZE = 8
+FLOOR_SCALING_FRAMES = 16
 STAGES = ("read files", "decode", "remap into panorama", "remap into sample buffer", "blend", "border rule", "encode",
           "labels", "HDF5 append")
 STITCH_STAGES = STAGES[:STAGES.index("encode") + 1]
@@ -126,6 +133,37 @@ def timed_build(source: DataSource, out: Path, cache_dir: Path, workers: int, sh
             "steady_cpu_ms": (cpu_last - cpu_first) / (frames - 1) * 1000.0 if steady else float("nan")}
 
 
+def _floor_process(rig: Rig, cache_dir: Path, jpegs: list[list[bytes]], start: Barrier, results: Queue) -> None:
+    """One process running the floor on ``jpegs`` on one thread, from when every process is ready."""
+    cv2.setNumThreads(1)
+    floor = StitchFloor(get_lookup_table(rig, PaperGeometry(), cache_dir=cache_dir), jpegs[0])
+    floor.cpu_ms(jpegs[:2])  # warm-up
+    start.wait()
+    began = time.perf_counter()
+    for frame in jpegs:
+        floor.frame(frame)
+    results.put(len(jpegs) / (time.perf_counter() - began))
+
+
+def floor_scaling(rig: Rig, cache_dir: Path, jpegs: list[list[bytes]], processes: int = 2) -> float:
+    """Total frames/s of ``processes`` floor processes at once over one such process alone: what this
+    machine allows the build's workers (shared caches, memory bandwidth, other jobs)."""
+    context = multiprocessing.get_context("forkserver")
+
+    def total_fps(count: int) -> float:
+        start, results = context.Barrier(count), context.Queue()
+        children = [context.Process(target=_floor_process, args=(rig, cache_dir, jpegs, start, results))
+                    for _ in range(count)]
+        for child in children:
+            child.start()
+        rates = [results.get() for _ in children]
+        for child in children:
+            child.join()
+        return sum(rates)
+
+    return total_fps(processes) / total_fps(1)
+
+
 def print_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
     """Columns padded to their widest cell, the first left-aligned."""
     widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
@@ -146,6 +184,7 @@ def run(source: DataSource, tmp: Path) -> None:
         first = timed_build(source, tmp / "out-first", cache, workers=1, shard_size=SHARD_SIZE, limit=1)
         single = timed_build(source, tmp / "out-1", cache, workers=1, shard_size=SHARD_SIZE)
     pool = timed_build(source, tmp / "out-2", cache, workers=2, shard_size=SHARD_SIZE)
+    ceiling = floor_scaling(frames[0].rig, cache, jpegs[:FLOOR_SCALING_FRAMES])
     build_ms = single["steady_cpu_ms"]
     stitch_ms = sum(stages[s] for s in STITCH_STAGES)
     overhead = build_ms - sum(stages.values())
@@ -167,6 +206,8 @@ def run(source: DataSource, tmp: Path) -> None:
                            f"{1e3 / result['steady_fps']:.1f}", f"{result['steady_fps'] / single['steady_fps']:.2f}"))
     print_table(("build", "frames", "wall s", "start-up s", "frames/s whole", "steady frames/s",
                  "steady wall ms/frame", "x 1 worker"), build_rows)
+    print(f"floor, 2 processes at once: {ceiling:.2f}x the frames/s of 1 process alone (this machine's ceiling "
+          f"for 2 workers; {min(len(jpegs), FLOOR_SCALING_FRAMES)} frames each)")
     print(f"targets: stitch <= {TARGET_STITCH}x floor (here {stitch_ms / floor_ms:.2f}), build <= {TARGET_BUILD}x "
           f"floor on 1 worker (here {build_ms / floor_ms:.2f}), 2 workers >= {TARGET_SCALING}x 1 worker "
           f"(here {pool['steady_fps'] / single['steady_fps']:.2f})")
