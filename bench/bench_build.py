@@ -112,6 +112,8 @@ def frame_stages(source: DataSource, frames: list[FrameRef], cache_dir: Path, sh
             for stage, start, end in zip(STAGES, clock, clock[1:]):
                 spent[stage] += (end - start) * 1e3
         writer.commit()
+    if not np.array_equal(pano, table.stitch(images)):  # the stages are LookupTable.stitch taken apart
+        raise SystemExit("bench_build: the staged stitch no longer equals LookupTable.stitch; update frame_stages")
     return {stage: ms / len(frames) for stage, ms in spent.items()}
 
 

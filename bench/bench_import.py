@@ -44,7 +44,7 @@ from benchlib import load_average
 
 from stitcher.h5deflate import INFLATER
 from stitcher.shards import ShardWriter
-from stitcher.sources.release import LABEL_DATASET, ReleaseSource
+from stitcher.sources.release import LABEL_DATASET, ReleaseSource, binary_labels
 from stitcher.synth.release import make_release, release_panorama
 
 TARGET_FPS = 200.0
@@ -71,15 +71,6 @@ def decode_check(frame) -> None:
         cv2.imdecode(np.frombuffer(handle.read(), np.uint8), cv2.IMREAD_COLOR)
 
 
-def h5py_labels(path: str) -> np.ndarray:
-    """The labels read by h5py's own filter pipeline, checked and cast as the import does."""
-    with h5py.File(path, "r", locking=False) as file:
-        labels = file[LABEL_DATASET][()]
-    if labels.view(f"u{labels.dtype.itemsize}").max(initial=0) > 1:
-        raise ValueError(f"{path}: label values must be 0 or 1")
-    return labels.astype(np.uint8)
-
-
 def shard_ms(source: ReleaseSource, frames: list, path: Path) -> float:
     """Wall ms per frame of writing ``frames`` (read beforehand) to one shard and committing it."""
     inputs = [(source.panorama(frame), source.labels(frame)) for frame in frames]
@@ -101,10 +92,13 @@ def sha256_ms(source: ReleaseSource, frames: list) -> float:
 
 
 class H5pyLabels(ReleaseSource):
-    """The baseline: the same release with its labels read by h5py (errors are not the importer's)."""
+    """The baseline: the same release with its labels read by h5py's own filter pipeline, then checked and
+    cast as the import does."""
 
     def labels(self, frame) -> np.ndarray:
-        return h5py_labels(frame.label_key.labels)
+        path = frame.label_key.labels
+        with h5py.File(path, "r", locking=False) as file:
+            return binary_labels(file[LABEL_DATASET][()], frame.frame_id, path)
 
 
 def load() -> str:

@@ -197,11 +197,19 @@ class ReleaseSource(DataSource):
             raise BadFrameError(frame.frame_id, f"{path}: missing label file") from None
         except (OSError, ValueError) as error:
             raise BadFrameError(frame.frame_id, f"{path}: not a readable HDF5 file ({error})") from None
-        # One pass: seen as unsigned, a negative value is huge, so the maximum alone tells 0/1 labels.
-        if labels.dtype != np.bool_ and labels.view(f"u{labels.dtype.itemsize}").max(initial=0) > 1:
-            raise BadFrameError(frame.frame_id, f"{path}: label values must be 0 or 1, found "
-                                                f"{labels.min()}..{labels.max()}")
-        return labels.astype(np.uint8)
+        return binary_labels(labels, frame.frame_id, path)
 
     def describe(self) -> dict[str, Any]:
         return {"name": "release", "dataset": self.dataset, "root": str(self.root)}
+
+
+def binary_labels(labels: np.ndarray, frame_id: str, path: str) -> np.ndarray:
+    """Integer or bool ``labels`` as uint8 after checking every value is 0 or 1.
+
+    Raises:
+        BadFrameError: naming the frame and the file, with the range of values found.
+    """
+    # Seen as unsigned, a negative value is huge, so the maximum alone tells 0/1 labels.
+    if labels.dtype != np.bool_ and labels.view(f"u{labels.dtype.itemsize}").max(initial=0) > 1:
+        raise BadFrameError(frame_id, f"{path}: label values must be 0 or 1, found {labels.min()}..{labels.max()}")
+    return labels.astype(np.uint8)
