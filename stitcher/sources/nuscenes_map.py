@@ -4,7 +4,7 @@ The label of a frame is the devkit's map mask of a 100 m x 100 m patch centred o
 with the lidar's yaw (DESIGN.md section 3), one channel per class of ``NUSCENES_CLASSES``; a class made of
 several map layers (``divider``, ``drivable_area`` with ``segments``) is the OR of their masks.
 
-Three things differ from calling the devkit directly; none changes a mask the devkit can draw:
+Four things differ from calling the devkit directly; none changes a mask the devkit can draw:
 
 * nuscenes-devkit 1.2.0 crashes on Shapely 2 when a line leaves and re-enters the patch (the clipped
   line is a ``MultiLineString``, which Shapely 2 no longer iterates); :func:`patch_devkit_multilinestring`
@@ -13,9 +13,10 @@ Three things differ from calling the devkit directly; none changes a mask the de
   per frame on a city map. :class:`MapRasterizer` builds each layer's geometries and an STRtree once and
   keeps only the records whose bounding box meets the patch's bounding box (a superset of those that
   intersect it). On those, in the devkit's record order, it runs the devkit's own sequence of operations
-  (the same shapely clips and ``shapely.affinity`` calls, batched over all pieces of a layer, then the
-  fills and polylines of ``mask_for_polygons`` / fixed ``mask_for_lines`` with the same vertex rounding,
-  piece after piece), so the masks are the same bits; the tests and the bench compare them with the devkit.
+  (:mod:`stitcher.sources.map_patch`: the same shapely clips, skipped where they cannot change a vertex,
+  and the same affine arithmetic, batched over all records of the layers of one kind, then the fills and
+  polylines of ``mask_for_polygons`` / fixed ``mask_for_lines`` with the same vertex rounding, piece after
+  piece), so the masks are the same bits; the tests and the bench compare them with the devkit.
 * a polygon whose edge lies exactly on the patch edge clips to a line or a mixed collection, on which the
   devkit raises ``AttributeError``; only the clip's polygonal parts are kept.
 * real maps hold invalid polygons (self-intersecting rings). The devkit drops them from every layer but
@@ -39,18 +40,16 @@ import numpy as np
 import shapely
 from nuscenes.map_expansion import map_api
 from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
-from shapely import affinity
 from shapely.errors import GEOSException
-from shapely.geometry import LineString, MultiPolygon, Polygon
+from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
 from stitcher.errors import DataError
+from stitcher.sources.map_patch import PatchBox, PatchFrame, Runs, to_patch_frame, unchanged_by_clipping
 
 PATCH_SIZE_M = (100.0, 100.0)
 CANVAS = (200, 200)
-PatchBox = tuple[float, float, float, float]
-_POLYGON, _MULTIPOLYGON = 3, 6  # shapely.get_type_id codes
 
 
 class MapGeometryError(DataError):
@@ -97,52 +96,12 @@ def lidar_patch(lidar2global: np.ndarray, *, patch_size_m: tuple[float, float] =
     return (float(pose[0, 3]), float(pose[1, 3]), *map(float, patch_size_m)), angle
 
 
-def _vertex_arrays(geoms: np.ndarray, to_pixels) -> list[np.ndarray]:
-    """The vertices of each of ``geoms`` as an (n, 2) integer array, read out and converted in one go.
-
-    ``to_pixels`` maps the stacked float64 coordinates to the int32 pixels the devkit draws with.
-    """
-    if len(geoms) == 0:
-        return []
-    splits = np.cumsum(shapely.get_num_coordinates(geoms))[:-1]
-    return np.split(to_pixels(shapely.get_coordinates(geoms)), splits)
-
-
-def _draw_lines(lines: np.ndarray, mask: np.ndarray) -> None:
-    """Draw LineStrings (or Points) into ``mask`` exactly as the devkit draws one line.
-
-    Vertices truncated to int32, open polylines, value 1, thickness 2 px; drawing value 1 is a union,
-    so one ``cv2.polylines`` call for all lines equals one call per line.
-    """
-    arrays = _vertex_arrays(lines, lambda coords: coords.astype(np.int32))
-    if arrays:
-        cv2.polylines(mask, arrays, False, 1, 2)
-
-
-def _mask_for_lines(lines: LineString, mask: np.ndarray) -> np.ndarray:
-    """Shapely 2 proof ``NuScenesMapExplorer.mask_for_lines``: each part drawn as the devkit draws a line."""
-    _draw_lines(shapely.get_parts(lines), mask)
+def _mask_for_lines(lines: BaseGeometry, mask: np.ndarray) -> np.ndarray:
+    """Shapely 2 proof ``NuScenesMapExplorer.mask_for_lines``: each part drawn as the devkit draws a line
+    (vertices truncated to int32, an open polyline, value 1, 2 px thick)."""
+    parts = shapely.get_parts(lines)
+    cv2.polylines(mask, [shapely.get_coordinates(part).astype(np.int32) for part in parts], False, 1, 2)
     return mask
-
-
-def _fill_polygons(pieces: np.ndarray, mask: np.ndarray) -> None:
-    """The devkit's ``mask_for_polygons`` on each MultiPolygon of ``pieces`` in turn.
-
-    Per piece, as the devkit: its exterior rings, vertices rounded to int32, filled with 1, then its holes
-    filled with 0. The order matters (a later piece's hole erases an earlier piece), so only the ring
-    extraction is batched.
-    """
-    polygons, piece_of_polygon = shapely.get_parts(pieces, return_index=True)
-    rings, polygon_of_ring = shapely.get_rings(polygons, return_index=True)
-    arrays = _vertex_arrays(rings, lambda coords: coords.round().astype(np.int32))
-    exterior = np.r_[True, polygon_of_ring[1:] != polygon_of_ring[:-1]]  # each polygon's first ring
-    piece_of_ring = piece_of_polygon[polygon_of_ring]
-    bounds = np.searchsorted(piece_of_ring, np.arange(len(pieces) + 1))
-    for start, stop in zip(bounds[:-1], bounds[1:]):
-        cv2.fillPoly(mask, [arrays[r] for r in range(start, stop) if exterior[r]], 1)
-        holes = [arrays[r] for r in range(start, stop) if not exterior[r]]
-        if holes:
-            cv2.fillPoly(mask, holes, 0)
 
 
 def patch_devkit_multilinestring() -> None:
@@ -152,48 +111,6 @@ def patch_devkit_multilinestring() -> None:
     raises ``TypeError`` as soon as a divider leaves and re-enters a patch.
     """
     NuScenesMapExplorer.mask_for_lines = staticmethod(_mask_for_lines)
-
-
-def _batched(transform, pieces: np.ndarray, *args, **kwargs) -> np.ndarray:
-    """A ``shapely.affinity`` function applied to every geometry of ``pieces`` in one call.
-
-    The affinity functions compute each output coordinate from its own input coordinate only, so
-    transforming one GeometryCollection of all pieces gives every piece bit for bit what one call per
-    piece gives, without the per-call Python overhead.
-    """
-    if len(pieces) == 0:
-        return pieces
-    return shapely.get_parts(transform(shapely.geometrycollections(pieces), *args, **kwargs))
-
-
-def _polygonal(pieces: np.ndarray) -> np.ndarray:
-    """Clipped polygons without the lines and points where they only touch the patch edge.
-
-    The devkit raises ``AttributeError`` on such a zero-area or mixed clip (a polygon edge lying exactly
-    on the patch edge); a Polygon or MultiPolygon, all the devkit can draw, passes unchanged.
-    """
-    out = pieces.copy()
-    types = shapely.get_type_id(pieces)
-    for k in np.flatnonzero((types != _POLYGON) & (types != _MULTIPOLYGON)):
-        out[k] = MultiPolygon([part for part in shapely.get_parts(pieces[k]) if part.geom_type == "Polygon"])
-    return out
-
-
-def _as_multipolygons(pieces: np.ndarray) -> np.ndarray:
-    """Polygons wrapped as one-part MultiPolygons, as the devkit wraps them before clipping and drawing."""
-    single = shapely.get_type_id(pieces) == _POLYGON
-    out = pieces.copy()
-    if single.any():
-        out[single] = shapely.multipolygons(pieces[single], indices=np.arange(int(single.sum())))
-    return out
-
-
-def _clip(pieces: np.ndarray, patch: Polygon, is_polygon: bool) -> np.ndarray:
-    """The non-empty parts of ``pieces`` inside ``patch`` (polygonal parts only for a polygon layer)."""
-    clipped = shapely.intersection(pieces, patch)
-    if is_polygon:
-        clipped = _polygonal(clipped)
-    return clipped[~shapely.is_empty(clipped)]
 
 
 def _polygonal_parts(geometry: BaseGeometry) -> Polygon | MultiPolygon:
@@ -228,6 +145,7 @@ class _LayerIndex:
         self.tokens = [token for token, _ in pairs]
         self.geoms = np.array([geometry for _, geometry in pairs], dtype=object)
         self.tree = shapely.STRtree(self.geoms)
+        self.unclipped = unchanged_by_clipping(self.geoms)  # drawn unclipped when inside the patch
 
     def _repaired(self, token: str, polygon: Polygon, repairs: MapRepairs) -> Polygon | MultiPolygon | None:
         """``polygon`` if valid, else its repair, else None; the last two are recorded in ``repairs``."""
@@ -246,22 +164,6 @@ class _LayerIndex:
         # Envelope overlap is necessary for a non-empty intersection, so nothing the devkit keeps is lost;
         # sorting keeps the devkit's drawing order, which matters because a later polygon's hole erases.
         return np.sort(self.tree.query(patch))
-
-    def patch_geometry(self, indices: np.ndarray, patch: Polygon, patch_box: PatchBox, patch_angle: float
-                       ) -> np.ndarray:
-        """The devkit's ``get_map_geom`` for these geometries: clipped, turned by -angle, centred on 0.
-
-        Args:
-            indices: which geometries (:meth:`candidates`).
-            patch: the rotated patch polygon in global metres (``get_patch_coord(patch_box, angle)``).
-            patch_box: (x, y, height, width), global metres.
-            patch_angle: degrees.
-        """
-        pieces = _clip(self.geoms[indices], patch, self.is_polygon)
-        x, y = patch_box[0], patch_box[1]
-        pieces = _batched(affinity.rotate, pieces, -patch_angle, origin=(x, y), use_radians=False)
-        pieces = _batched(affinity.affine_transform, pieces, [1.0, 0.0, 0.0, 1.0, -x, -y])
-        return _as_multipolygons(pieces) if self.is_polygon else pieces
 
 
 class MapRasterizer:
@@ -287,7 +189,6 @@ class MapRasterizer:
         self.class_layers = NUSCENES_CLASS_LAYERS[drivable_area]
         self.canvas = (int(canvas[0]), int(canvas[1]))
         self.patch_size_m = (float(patch_size_m[0]), float(patch_size_m[1]))
-        self._local_patch = NuScenesMapExplorer.get_patch_coord((0.0, 0.0, *self.patch_size_m))
         self.map = _load_map(Path(dataroot), location)
         patch_devkit_multilinestring()
         needed = dict.fromkeys(layer for cls in NUSCENES_CLASSES for layer in self.class_layers[cls])
@@ -296,6 +197,9 @@ class MapRasterizer:
             self._layers = {layer: _LayerIndex(self.map, layer, self.repairs) for layer in needed}
         except (KeyError, TypeError, ValueError) as exc:  # a record naming a missing node, a 2-point ring, ...
             raise DataError(f"{self.map.json_fname}: broken map geometry ({type(exc).__name__}: {exc})") from exc
+        # Layers of one kind are clipped and drawn as one batch per frame.
+        kinds = [[layer for layer in self._layers.values() if layer.is_polygon == kind] for kind in (True, False)]
+        self._groups = [group for group in kinds if group]
 
     def labels(self, lidar2global: np.ndarray) -> np.ndarray:
         """The frame's BEV label, (6, W, H) uint8 in {0, 1} (6, 200, 200 by default).
@@ -305,57 +209,58 @@ class MapRasterizer:
 
         Raises:
             MapGeometryError: naming the map file, layer and record token when shapely fails on a
-                record near the patch (only an unrepaired polygon is known to).
+                record crossing the patch edge (only an unrepaired polygon is known to).
         """
         patch_box, patch_angle = lidar_patch(lidar2global, patch_size_m=self.patch_size_m)
-        patch = NuScenesMapExplorer.get_patch_coord(patch_box, patch_angle)
-        masks = {name: self._layer_mask(layer, patch, patch_box, patch_angle) for name, layer in self._layers.items()}
-        out = np.zeros((len(NUSCENES_CLASSES), self.canvas[1], self.canvas[0]), np.uint8)
+        frame = PatchFrame.of(patch_box, patch_angle, self.canvas)
+        masks: dict[str, np.ndarray] = {}
+        for group in self._groups:
+            masks.update(self._group_masks(group, frame))
+        out = np.empty((len(NUSCENES_CLASSES), *self.canvas), np.uint8)
         for c, cls in enumerate(NUSCENES_CLASSES):
-            for layer in self.class_layers[cls]:
-                out[c] |= masks[layer].T
-        return out
+            first, *others = self.class_layers[cls]
+            out[c] = masks[first]
+            for layer in others:
+                out[c] |= masks[layer]
+        return np.ascontiguousarray(out.transpose(0, 2, 1))
 
-    def _layer_mask(self, layer: _LayerIndex, patch: Polygon, patch_box: PatchBox, patch_angle: float
-                    ) -> np.ndarray:
-        """One layer's (H, W) mask of the patch; on a shapely failure, find and name the record."""
-        def draw(indices: np.ndarray) -> np.ndarray:
-            return self._draw(layer.patch_geometry(indices, patch, patch_box, patch_angle), layer.is_polygon)
+    def _group_masks(self, layers: list[_LayerIndex], frame: PatchFrame) -> dict[str, np.ndarray]:
+        """The (H, W) masks of layers of one kind (all polygon or all line layers), their records batched.
 
-        def fails(index: int) -> bool:
-            try:
-                draw(np.array([index]))
-            except GEOSException:
-                return True
-            return False
-
-        indices = layer.candidates(patch)
-        try:
-            return draw(indices)
-        except GEOSException as error:  # redo the batch one record at a time to name the culprit
-            culprit = next((index for index in indices if fails(index)), indices[0])
-            raise MapGeometryError(f"{self.map.json_fname}: layer {layer.layer} record {layer.tokens[culprit]}: "
-                                   f"shapely fails on it ({error})") from None
-
-    def _draw(self, pieces: np.ndarray, is_polygon: bool) -> np.ndarray:
-        """The devkit's ``_polygon_geom_to_mask`` / ``_line_geom_to_mask``, batched: an (H, W) mask.
-
-        Clip to the local patch, shift its corner to 0, scale to pixels, then draw as the devkit's
-        ``mask_for_polygons`` / (fixed) ``mask_for_lines`` do, piece after piece.
+        Each record near the patch is one piece, numbered layer after layer in record order, the order the
+        devkit draws them in; only the pieces crossing the patch edge are clipped (module ``map_patch``).
         """
-        patch_h, patch_w = self.patch_size_m
-        pieces = _clip(pieces, self._local_patch, is_polygon)
-        pieces = _batched(affinity.affine_transform, pieces, [1.0, 0.0, 0.0, 1.0, patch_w / 2.0, patch_h / 2.0])
-        pieces = _batched(affinity.scale, pieces, xfact=self.canvas[1] / patch_w, yfact=self.canvas[0] / patch_h,
-                          origin=(0, 0))
-        mask = np.zeros(self.canvas, np.uint8)
-        if len(pieces) == 0:
-            return mask
-        if is_polygon:
-            _fill_polygons(pieces, mask)
-        else:
-            _draw_lines(shapely.get_parts(pieces), mask)
-        return mask
+        is_polygon = layers[0].is_polygon
+        picked = [layer.candidates(frame.patch) for layer in layers]
+        geoms = np.concatenate([layer.geoms[indices] for layer, indices in zip(layers, picked)])
+        first_piece = np.cumsum([0] + [len(indices) for indices in picked])
+        unclipped = np.concatenate([layer.unclipped[indices] for layer, indices in zip(layers, picked)])
+        inside, crossing = frame.split(shapely.bounds(geoms), unclipped)
+        pieces = np.arange(len(geoms))
+        try:
+            clipped, kept = to_patch_frame(geoms[crossing], frame, is_polygon)
+        except GEOSException as error:  # redo the batch one record at a time to name the culprit
+            raise self._culprit(layers, picked, first_piece, pieces[crossing], frame, error) from None
+        runs = Runs.of(geoms[inside], pieces[inside], clipped, pieces[crossing][kept], frame, is_polygon)
+        masks = {}
+        for k, layer in enumerate(layers):
+            masks[layer.layer] = np.zeros(self.canvas, np.uint8)
+            runs.draw(masks[layer.layer], first_piece[k:k + 2], is_polygon)
+        return masks
+
+    def _culprit(self, layers: list[_LayerIndex], picked: list[np.ndarray], first_piece: np.ndarray,
+                 crossing: np.ndarray, frame: PatchFrame, error: GEOSException) -> MapGeometryError:
+        """The error naming the first crossing piece shapely fails on alone (pieces as in :meth:`_group_masks`)."""
+        for piece in crossing:
+            k = int(np.searchsorted(first_piece, piece, side="right")) - 1
+            layer, record = layers[k], int(picked[k][piece - first_piece[k]])
+            try:
+                to_patch_frame(layer.geoms[[record]], frame, layer.is_polygon)
+            except GEOSException:
+                return MapGeometryError(f"{self.map.json_fname}: layer {layer.layer} record {layer.tokens[record]}: "
+                                        f"shapely fails on it ({error})")
+        return MapGeometryError(f"{self.map.json_fname}: layers {', '.join(layer.layer for layer in layers)}: "
+                                f"shapely fails on a batch of records, on none alone ({error})")
 
 
 def _load_map(dataroot: Path, location: str) -> NuScenesMap:

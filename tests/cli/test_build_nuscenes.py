@@ -468,9 +468,10 @@ def test_label_failure_names_frame_layer_and_record_and_skip_bad_skips_it(broken
     tokens = expected_frames(devkit, "mini_val")
     location, centre = frame_location(devkit, tokens[0])
     # A geometry shapely fails on, planted behind the load-time repair in this process's rasterizer
-    # (the build below runs in-process with one worker and uses it).
+    # (the build below runs in-process with one worker and uses it); it crosses the patch edge, where
+    # records are clipped.
     layer = rasterizer_for(broken_root, location, "layer")._layers["drivable_area"]
-    layer.geoms[0] = bowtie(centre)
+    layer.geoms[0] = bowtie(centre, half=60.0)
     layer.tree = shapely.STRtree(layer.geoms)
     culprit = f"layer drivable_area record {layer.tokens[0]}"
     out = tmp_path / "out"

@@ -259,9 +259,10 @@ def test_unrepairable_polygon_is_left_out_and_reported(tmp_path):
 
 def break_layer(rasterizer: MapRasterizer, layer: str) -> str:
     """Put an invalid polygon behind the load-time repair into a layer (as a geometry shapely still failed on
-    would be); returns the token it is listed under."""
+    would be), crossing the edge of a patch centred on ORIGIN (a record inside it is not clipped, so cannot
+    fail); returns the token it is listed under."""
     index = rasterizer._layers[layer]
-    index.geoms[0] = shapely.Polygon(shifted(BOWTIE))
+    index.geoms[0] = shapely.Polygon(shifted([(4 * x, 4 * y) for x, y in BOWTIE]))
     index.tree = shapely.STRtree(index.geoms)
     return index.tokens[0]
 
