@@ -216,13 +216,14 @@ class MapRasterizer:
         masks: dict[str, np.ndarray] = {}
         for group in self._groups:
             masks.update(self._group_masks(group, frame))
-        out = np.empty((len(NUSCENES_CLASSES), *self.canvas), np.uint8)
+        out = np.empty((len(NUSCENES_CLASSES), self.canvas[1], self.canvas[0]), np.uint8)
         for c, cls in enumerate(NUSCENES_CLASSES):
             first, *others = self.class_layers[cls]
-            out[c] = masks[first]
+            mask = masks[first]
             for layer in others:
-                out[c] |= masks[layer]
-        return np.ascontiguousarray(out.transpose(0, 2, 1))
+                mask = mask | masks[layer]
+            cv2.transpose(mask, out[c])
+        return out
 
     def _group_masks(self, layers: list[_LayerIndex], frame: PatchFrame) -> dict[str, np.ndarray]:
         """The (H, W) masks of layers of one kind (all polygon or all line layers), their records batched.
