@@ -112,29 +112,42 @@ def rasterize_boxes(boxes: np.ndarray, lidar2global: np.ndarray, *, canvas: tupl
     size_i, size_j = canvas[1], canvas[0]
     step_i, step_j = patch_w / size_i, patch_h / size_j
     out = np.zeros((len(NUSCENES_OBJECT_CLASSES), size_i, size_j), np.uint8)
+    if not len(boxes):
+        return out
     angle = math.radians(angle_deg)
     cos_a, sin_a = math.cos(angle), math.sin(angle)
-    for cls, gx, gy, width, length, yaw in boxes:
-        # The box centre in the patch frame (lidar x right, y forward), then the cells its circle can reach.
-        bx = cos_a * (gx - cx) + sin_a * (gy - cy)
-        by = -sin_a * (gx - cx) + cos_a * (gy - cy)
-        reach = math.hypot(width, length) / 2
-        i0, i1 = _cell_span(bx, reach, step_i, patch_w, size_i)
-        j0, j1 = _cell_span(by, reach, step_j, patch_h, size_j)
-        if i0 >= i1 or j0 >= j1:
-            continue
-        px = np.arange(i0, i1) * step_i - patch_w / 2 - bx
-        py = np.arange(j0, j1) * step_j - patch_h / 2 - by
-        cos_b, sin_b = math.cos(yaw - angle), math.sin(yaw - angle)
-        along = px[:, None] * cos_b + py[None, :] * sin_b
-        across = py[None, :] * cos_b - px[:, None] * sin_b
-        inside = (np.abs(along) <= length / 2) & (np.abs(across) <= width / 2)
-        out[int(cls), i0:i1, j0:j1] |= inside
+    cls, gx, gy, width, length, yaw = boxes.T
+    # The box centres in the patch frame (lidar x right, y forward), then the cells their circles can reach.
+    bx = cos_a * (gx - cx) + sin_a * (gy - cy)
+    by = -sin_a * (gx - cx) + cos_a * (gy - cy)
+    reach = np.array([math.hypot(w, l) / 2 for w, l in zip(width.tolist(), length.tolist())])
+    i0, i1 = _cell_spans(bx, reach, step_i, patch_w, size_i)
+    j0, j1 = _cell_spans(by, reach, step_j, patch_h, size_j)
+    keep = (i0 < i1) & (j0 < j1)
+    if not keep.any():
+        return out
+    cls, length, width, bx, by, i0, i1, j0, j1 = (a[keep] for a in (cls, length, width, bx, by, i0, i1, j0, j1))
+    # All boxes at once, each in a window of the largest box's size; cells past its own span are masked.
+    i = i0[:, None] + np.arange((i1 - i0).max())  # (n, wi)
+    j = j0[:, None] + np.arange((j1 - j0).max())  # (n, wj)
+    px = (i * step_i - patch_w / 2 - bx[:, None])[:, :, None]
+    py = (j * step_j - patch_h / 2 - by[:, None])[:, None, :]
+    turn = [yaw_k - angle for yaw_k in yaw[keep].tolist()]
+    cos_b = np.array([math.cos(t) for t in turn])[:, None, None]
+    sin_b = np.array([math.sin(t) for t in turn])[:, None, None]
+    along = px * cos_b + py * sin_b
+    across = py * cos_b - px * sin_b
+    inside = ((np.abs(along) <= length[:, None, None] / 2) & (np.abs(across) <= width[:, None, None] / 2)
+              & (i < i1[:, None])[:, :, None] & (j < j1[:, None])[:, None, :])
+    box, wi, wj = np.nonzero(inside)
+    out[cls.astype(np.intp)[box], i[box, wi], j[box, wj]] = 1
     return out
 
 
-def _cell_span(centre: float, reach: float, step: float, extent: float, cells: int) -> tuple[int, int]:
-    """[first, stop) cell indices whose centres lie within ``reach`` of ``centre`` on one axis, clipped."""
-    first = math.ceil((centre - reach + extent / 2) / step)
-    stop = math.floor((centre + reach + extent / 2) / step) + 1
-    return max(first, 0), min(stop, cells)
+def _cell_spans(centre: np.ndarray, reach: np.ndarray, step: float, extent: float, cells: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """[first, stop) cell indices whose centres lie within ``reach`` of ``centre`` on one axis, clipped; one
+    pair per box."""
+    first = np.ceil((centre - reach + extent / 2) / step).astype(np.intp)
+    stop = np.floor((centre + reach + extent / 2) / step).astype(np.intp) + 1
+    return np.maximum(first, 0), np.minimum(stop, cells)
