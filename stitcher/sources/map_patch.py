@@ -154,37 +154,37 @@ def _clip_or_none(geometry: BaseGeometry, box: Polygon | None) -> BaseGeometry |
         return None
 
 
-def clip(pieces: np.ndarray, patch: Polygon, is_polygon: bool) -> tuple[np.ndarray, np.ndarray]:
-    """The non-empty clips of ``pieces`` to ``patch`` (polygonal parts only for a polygon layer), and the
-    positions in ``pieces`` they come from."""
-    clipped = shapely.intersection(pieces, patch)
-    if is_polygon:
-        clipped = _polygonal(clipped)
+def clip(pieces: np.ndarray, patch: Polygon, polygonal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The non-empty clips of ``pieces`` to ``patch`` (polygonal parts only, where ``polygonal``: the pieces
+    of polygon layers), and the positions in ``pieces`` they come from."""
+    clipped = _polygonal(shapely.intersection(pieces, patch), polygonal)
     kept = np.flatnonzero(~shapely.is_empty(clipped))
     return clipped[kept], kept
 
 
-def _polygonal(pieces: np.ndarray) -> np.ndarray:
+def _polygonal(pieces: np.ndarray, polygonal: np.ndarray) -> np.ndarray:
     """Clipped polygons without the lines and points where they only touch the patch edge.
 
     The devkit raises ``AttributeError`` on such a zero-area or mixed clip (a polygon edge lying exactly
-    on the patch edge); a Polygon or MultiPolygon, all the devkit can draw, passes unchanged.
+    on the patch edge); a Polygon or MultiPolygon, all the devkit can draw, and the pieces of line layers
+    (not ``polygonal``) pass unchanged.
     """
     out = pieces.copy()
     types = shapely.get_type_id(pieces)
-    for k in np.flatnonzero((types != _POLYGON) & (types != _MULTIPOLYGON)):
+    for k in np.flatnonzero(polygonal & (types != _POLYGON) & (types != _MULTIPOLYGON)):
         out[k] = MultiPolygon([part for part in shapely.get_parts(pieces[k]) if part.geom_type == "Polygon"])
     return out
 
 
-def to_patch_frame(geoms: np.ndarray, frame: PatchFrame, is_polygon: bool) -> tuple[np.ndarray, np.ndarray]:
+def to_patch_frame(geoms: np.ndarray, frame: PatchFrame, polygonal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The devkit's ``get_map_geom`` + second clip for records crossing the patch edge: clip to the patch,
-    turn and shift into the patch frame, clip to the local patch. Returns the pieces (patch frame, metres) and
-    the positions in ``geoms`` they come from. Raises ``GEOSException`` as shapely does."""
-    pieces, kept = clip(geoms, frame.patch, is_polygon)
+    turn and shift into the patch frame, clip to the local patch. ``polygonal`` says which records belong to
+    polygon layers. Returns the pieces (patch frame, metres) and the positions in ``geoms`` they come from.
+    Raises ``GEOSException`` as shapely does."""
+    pieces, kept = clip(geoms, frame.patch, polygonal)
     if len(pieces):
         pieces = shapely.transform(pieces, lambda coords: apply_affine(coords, *frame.to_local))
-    pieces, kept_again = clip(pieces, frame.local_patch, is_polygon)
+    pieces, kept_again = clip(pieces, frame.local_patch, polygonal[kept])
     return pieces, kept[kept_again]
 
 

@@ -14,7 +14,7 @@ Four things differ from calling the devkit directly; none changes a mask the dev
   keeps only the records whose bounding box meets the patch's bounding box (a superset of those that
   intersect it). On those, in the devkit's record order, it runs the devkit's own sequence of operations
   (:mod:`stitcher.sources.map_patch`: the same shapely clips, skipped where they cannot change a vertex,
-  and the same affine arithmetic, batched over all records of the layers of one kind, then the fills and
+  and the same affine arithmetic, batched over all records of all layers, then the fills and
   polylines of ``mask_for_polygons`` / fixed ``mask_for_lines`` with the same vertex rounding, piece after
   piece), so the masks are the same bits; the tests and the bench compare them with the devkit.
 * a polygon whose edge lies exactly on the patch edge clips to a line or a mixed collection, on which the
@@ -197,9 +197,6 @@ class MapRasterizer:
             self._layers = {layer: _LayerIndex(self.map, layer, self.repairs) for layer in needed}
         except (KeyError, TypeError, ValueError) as exc:  # a record naming a missing node, a 2-point ring, ...
             raise DataError(f"{self.map.json_fname}: broken map geometry ({type(exc).__name__}: {exc})") from exc
-        # Layers of one kind are clipped and drawn as one batch per frame.
-        kinds = [[layer for layer in self._layers.values() if layer.is_polygon == kind] for kind in (True, False)]
-        self._groups = [group for group in kinds if group]
 
     def labels(self, lidar2global: np.ndarray) -> np.ndarray:
         """The frame's BEV label, (6, W, H) uint8 in {0, 1} (6, 200, 200 by default).
@@ -212,10 +209,7 @@ class MapRasterizer:
                 record crossing the patch edge (only an unrepaired polygon is known to).
         """
         patch_box, patch_angle = lidar_patch(lidar2global, patch_size_m=self.patch_size_m)
-        frame = PatchFrame.of(patch_box, patch_angle, self.canvas)
-        masks: dict[str, np.ndarray] = {}
-        for group in self._groups:
-            masks.update(self._group_masks(group, frame))
+        masks = self._layer_masks(PatchFrame.of(patch_box, patch_angle, self.canvas))
         out = np.empty((len(NUSCENES_CLASSES), self.canvas[1], self.canvas[0]), np.uint8)
         for c, cls in enumerate(NUSCENES_CLASSES):
             first, *others = self.class_layers[cls]
@@ -225,43 +219,48 @@ class MapRasterizer:
             cv2.transpose(mask, out[c])
         return out
 
-    def _group_masks(self, layers: list[_LayerIndex], frame: PatchFrame) -> dict[str, np.ndarray]:
-        """The (H, W) masks of layers of one kind (all polygon or all line layers), their records batched.
+    def _layer_masks(self, frame: PatchFrame) -> dict[str, np.ndarray]:
+        """The (H, W) mask of every needed layer for one patch, the records of all layers batched.
 
         Each record near the patch is one piece, numbered layer after layer in record order, the order the
         devkit draws them in; only the pieces crossing the patch edge are clipped (module ``map_patch``).
         """
-        is_polygon = layers[0].is_polygon
+        layers = list(self._layers.values())
         picked = [layer.candidates(frame.patch) for layer in layers]
+        counts = [len(indices) for indices in picked]
         geoms = np.concatenate([layer.geoms[indices] for layer, indices in zip(layers, picked)])
-        first_piece = np.cumsum([0] + [len(indices) for indices in picked])
+        first_piece = np.cumsum([0, *counts])
+        polygonal = np.repeat([layer.is_polygon for layer in layers], counts)
         unclipped = np.concatenate([layer.unclipped[indices] for layer, indices in zip(layers, picked)])
         inside, crossing = frame.split(shapely.bounds(geoms), unclipped)
         pieces = np.arange(len(geoms))
         try:
-            clipped, kept = to_patch_frame(geoms[crossing], frame, is_polygon)
+            clipped, kept = to_patch_frame(geoms[crossing], frame, polygonal[crossing])
         except GEOSException as error:  # redo the batch one record at a time to name the culprit
             raise self._culprit(layers, picked, first_piece, pieces[crossing], frame, error) from None
-        runs = Runs.of(geoms[inside], pieces[inside], clipped, pieces[crossing][kept], frame, is_polygon)
+        kept = pieces[crossing][kept]
+        runs = {kind: Runs.of(geoms[inside & (polygonal == kind)], pieces[inside & (polygonal == kind)],
+                              clipped[polygonal[kept] == kind], kept[polygonal[kept] == kind], frame, kind)
+                for kind in (True, False)}
         masks = {}
         for k, layer in enumerate(layers):
             masks[layer.layer] = np.zeros(self.canvas, np.uint8)
-            runs.draw(masks[layer.layer], first_piece[k:k + 2], is_polygon)
+            runs[layer.is_polygon].draw(masks[layer.layer], first_piece[k:k + 2], layer.is_polygon)
         return masks
 
     def _culprit(self, layers: list[_LayerIndex], picked: list[np.ndarray], first_piece: np.ndarray,
                  crossing: np.ndarray, frame: PatchFrame, error: GEOSException) -> MapGeometryError:
-        """The error naming the first crossing piece shapely fails on alone (pieces as in :meth:`_group_masks`)."""
+        """The error naming the first crossing piece shapely fails on alone (pieces as in :meth:`_layer_masks`)."""
         for piece in crossing:
             k = int(np.searchsorted(first_piece, piece, side="right")) - 1
             layer, record = layers[k], int(picked[k][piece - first_piece[k]])
             try:
-                to_patch_frame(layer.geoms[[record]], frame, layer.is_polygon)
+                to_patch_frame(layer.geoms[[record]], frame, np.array([layer.is_polygon]))
             except GEOSException:
                 return MapGeometryError(f"{self.map.json_fname}: layer {layer.layer} record {layer.tokens[record]}: "
                                         f"shapely fails on it ({error})")
-        return MapGeometryError(f"{self.map.json_fname}: layers {', '.join(layer.layer for layer in layers)}: "
-                                f"shapely fails on a batch of records, on none alone ({error})")
+        return MapGeometryError(f"{self.map.json_fname}: shapely fails on a batch of records near the patch, "
+                                f"on none alone ({error})")
 
 
 def _load_map(dataroot: Path, location: str) -> NuScenesMap:
