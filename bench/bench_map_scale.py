@@ -13,8 +13,10 @@ lidar poses in each:
 
 Columns: ``RSS MB`` is the worker's resident memory (``VmRSS``) after importing the libraries, after
 loading all four maps and after labelling; ``peak MB`` is ``VmHWM``; ``ms/frame`` is wall and CPU time of
-``MapRasterizer.labels`` divided by the frames labelled. Targets: <= 1.5 GB per worker; CPU per frame <= 10 ms
-at real size (issue 17), <= 20 ms on the dense map.
+``MapRasterizer.labels`` divided by the frames labelled; ``clips ms/f`` is the CPU time per frame, in the same
+worker and on the same poses, of the GEOS work an exact label cannot skip (the devkit's two clips of the
+records crossing the patch edge, alone), and ``x clips`` divides ``CPU ms/f`` by it. Targets: <= 1.5 GB per
+worker; CPU per frame <= 10 ms at real size (issue 17), <= 20 ms on the dense map.
 
 Run: ``.venv/bin/python bench/bench_map_scale.py [--quick]``.
 """
@@ -190,7 +192,28 @@ def worker(root: Path, shape: CityShape, frames: int) -> dict:
     report["peak"] = _memory_mb()["VmHWM"]
     report["frames"] = len(poses)
     report["ink"] = ink
+    report["clips_ms"] = geos_clips_ms([rasterizers[location] for location in where], poses)
     return report
+
+
+def geos_clips_ms(rasterizers: list, poses: list[np.ndarray]) -> float:
+    """CPU ms per frame of the GEOS work no exact label can skip: the devkit's two clips (to the patch, then,
+    turned into its frame, to the local patch) of every record crossing the patch edge, in one call each."""
+    import shapely
+
+    from stitcher.sources.map_patch import PatchFrame, apply_affine
+    from stitcher.sources.nuscenes_map import lidar_patch
+
+    cpu = time.process_time()
+    for rasterizer, pose in zip(rasterizers, poses):
+        frame = PatchFrame.of(*lidar_patch(pose), rasterizer.canvas)
+        layers = rasterizer._layers.values()
+        geoms = np.concatenate([layer.geoms[layer.candidates(frame.patch)] for layer in layers])
+        crossing = geoms[frame.split(shapely.bounds(geoms))[1]]
+        pieces = shapely.intersection(crossing, frame.patch)
+        pieces = shapely.transform(pieces[~shapely.is_empty(pieces)], lambda xy: apply_affine(xy, *frame.to_local))
+        shapely.intersection(pieces, frame.local_patch)
+    return (time.process_time() - cpu) / len(poses) * 1e3
 
 
 def _offset(index: int) -> tuple[float, float]:
@@ -242,11 +265,11 @@ def main() -> None:
         rows.append((shape, report))
     print(f"\none worker per map size, all {len(LOCATIONS)} locations loaded, {frames} frames labelled per location")
     print(f"{'map':<18}{'load s':>7}{'RSS MB imported':>16}{'loaded':>9}{'labelled':>10}{'peak MB':>9}"
-          f"{'wall ms/f':>11}{'CPU ms/f':>10}{'target ms':>10}")
+          f"{'wall ms/f':>11}{'CPU ms/f':>10}{'target ms':>10}{'clips ms/f':>11}{'x clips':>8}")
     for shape, report in rows:
         print(f"{shape.name:<18}{report['load_s']:>7.1f}{report['imported']:>16.0f}{report['loaded']:>9.0f}"
               f"{report['labelled']:>10.0f}{report['peak']:>9.0f}{report['wall_ms']:>11.1f}{report['cpu_ms']:>10.1f}"
-              f"{shape.target_ms:>10.0f}")
+              f"{shape.target_ms:>10.0f}{report['clips_ms']:>11.1f}{report['cpu_ms'] / report['clips_ms']:>8.2f}")
     for shape, report in rows:
         memory_ok, time_ok = report["peak"] <= TARGET_MB, report["cpu_ms"] <= shape.target_ms
         print(f"targets, {shape.name}: peak <= {TARGET_MB:.0f} MB per worker: {'met' if memory_ok else 'MISSED'}; "
