@@ -1,6 +1,6 @@
 """Whole-build speed of ``onebev-build deepaccident`` on synthetic 1600x900 frames, against two stitch floors.
 
-Same measurements as ``bench_build.py`` (whose floors and build timers it reuses), on the DeepAccident source, plus
+Same measurements as ``bench_build.py`` (its ``run``: floor, stages, builds), on the DeepAccident source, plus
 the two per-frame costs this source adds: planning (a calib pickle per frame) and the BEV label
 (a 1200x1200 npz), the label timed against the reference order of work (one-hot of 17 tags, then
 a 17-channel resize) in the same process.
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from bench_build import BUILD_HEADER, build_rows, print_table
+from bench_build import run
 from benchlib import load_average
 
 from stitcher.classes import DEEPACCIDENT_TAGS
@@ -59,8 +59,7 @@ def main() -> None:
         bev = [read_bev_image(f.label_key.bev_path) for f in frames]
         fast, reference = mean_ms(bev_labels, bev), mean_ms(reference_labels, bev)
         read = mean_ms(lambda f: read_bev_image(f.label_key.bev_path), frames, repeats=1)
-        rows = build_rows(source, Path(tmp))
-    print_table(BUILD_HEADER, rows)
+        run(source, Path(tmp))
     print(f"per frame: plan {plan_ms:.2f} ms (calib pickle + rig reuse); BEV npz read {read:.1f} ms; "
           f"label {fast:.2f} ms vs reference one-hot-then-resize {reference:.2f} ms ({reference / fast:.1f}x)")
     print(load_average("end"))

@@ -77,6 +77,9 @@ class PatchFrame:
         local_patch: the same patch in its own frame, centred on 0.
         to_local: global metres -> patch frame (turn by -angle about the centre, then shift it to 0).
         to_pixels: patch frame -> mask pixels (shift the corner to 0, scale to the canvas).
+        centre: the patch centre, global metres.
+        half_size: half the patch's extent along its own x and y axes, metres.
+        angle_rad: the patch's turn, counter-clockwise from global x.
     """
 
     patch: Polygon
@@ -84,7 +87,7 @@ class PatchFrame:
     to_local: tuple[Affine, Affine]
     to_pixels: tuple[Affine, Affine]
     centre: tuple[float, float]
-    half_size: tuple[float, float]  # (x, y) half extents in metres
+    half_size: tuple[float, float]
     angle_rad: float
 
     @classmethod

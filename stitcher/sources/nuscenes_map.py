@@ -125,7 +125,8 @@ class _LayerIndex:
     Holds the geometries the devkit's ``_get_layer_polygon`` / ``_get_layer_line`` would clip: every
     polygon of every ``drivable_area`` record, the polygon of each other polygon record, the non-empty
     line of each line record; invalid polygons repaired (module docstring) and counted in ``repairs``.
-    ``tokens`` holds the record token of each geometry, for error messages.
+    ``tokens`` holds the record token of each geometry, for error messages; ``unclipped`` which geometries
+    need no clip where they lie inside a patch (``map_patch.unchanged_by_clipping``).
     """
 
     def __init__(self, nusc_map: NuScenesMap, layer: str, repairs: MapRepairs):
@@ -145,7 +146,7 @@ class _LayerIndex:
         self.tokens = [token for token, _ in pairs]
         self.geoms = np.array([geometry for _, geometry in pairs], dtype=object)
         self.tree = shapely.STRtree(self.geoms)
-        self.unclipped = unchanged_by_clipping(self.geoms)  # drawn unclipped when inside the patch
+        self.unclipped = unchanged_by_clipping(self.geoms)
 
     def _repaired(self, token: str, polygon: Polygon, repairs: MapRepairs) -> Polygon | MultiPolygon | None:
         """``polygon`` if valid, else its repair, else None; the last two are recorded in ``repairs``."""
