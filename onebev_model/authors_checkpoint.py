@@ -202,6 +202,7 @@ def write_checkpoint(authors: AuthorsCheckpoint, target: str | PathLike[str], *,
         "imported_from": {"file": str(authors.path), "sha256": authors.sha256, "meta": authors.meta,
                           "unused_entries": list(authors.unused_entries)},
     }, Path(target))
-    parameters = sum(t.numel() for k, t in state.items() if k in _parameter_names(train_config.model))
+    names = _parameter_names(train_config.model)  # one meta-device build, not one per tensor
+    parameters = sum(t.numel() for k, t in state.items() if k in names)
     return ImportReport(tensors=len(state), parameters=parameters, model_preset=train_config.model_preset,
                         checkpoint=authors)
