@@ -9,7 +9,9 @@ All in one process, on the same frames (>= 40 real-size frames, 8 with ``--quick
    buffer, blend of the shared columns, border rule, encode, labels, HDF5 append), CPU ms per stage, run one
    after another on this thread (the build overlaps read files and HDF5 append with the rest on a
    reader and a writer thread; their CPU time counts all the same);
-3. whole builds: 1 frame (``--limit 1``), then N frames with 1 worker (in-process) and 2 workers;
+3. whole builds: 1 frame (``--limit 1``), then N frames with 1 worker (in-process) and 2 workers, that pair
+   three times back to back (the 2-worker figure is the median of the three ratios: on a shared machine a
+   neighbour's burst during one build would otherwise decide it);
 4. the machine's own ceiling for 2 workers: the floor run in 2 processes at once (each on one thread, 16
    frames) against 1 process alone, total frames/s over frames/s.
 
@@ -57,7 +59,10 @@ from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.synth import make_nuscenes
 
 TARGET_STITCH, TARGET_BUILD, TARGET_SCALING = 1.1, 1.3, 1.8
-SHARD_SIZE = 8
+# 40 frames (24 mini_train + 16 mini_val) make 10 shards of 4, 5 for each of 2 workers; shards of 8 made 5, and the
+# worker left with 2 sat idle through the other's third, which capped the 2-worker figure near 1.7x.
+SHARD_SIZE = 4
+SCALING_PAIRS = 3  # 1-worker and 2-worker builds run back to back, so a neighbour's burst spoils one ratio only
 FLOOR_SCALING_FRAMES = 16
 STAGES = ("read files", "decode", "remap into panorama", "remap into sample buffer", "blend", "border rule", "encode",
           "labels", "HDF5 append")
@@ -184,8 +189,12 @@ def run(source: DataSource, tmp: Path) -> None:
         frame_stages(source, frames[:1], cache, tmp / "warm-up.h5")  # numba's cached kernels load on first use
         stages = frame_stages(source, frames, cache, tmp / "stages.h5")
         first = timed_build(source, tmp / "out-first", cache, workers=1, shard_size=SHARD_SIZE, limit=1)
-        single = timed_build(source, tmp / "out-1", cache, workers=1, shard_size=SHARD_SIZE)
-    pool = timed_build(source, tmp / "out-2", cache, workers=2, shard_size=SHARD_SIZE)
+        pairs = [(timed_build(source, tmp / f"out-1-{k}", cache, workers=1, shard_size=SHARD_SIZE),
+                  timed_build(source, tmp / f"out-2-{k}", cache, workers=2, shard_size=SHARD_SIZE))
+                 for k in range(SCALING_PAIRS)]
+    single, pool = pairs[0]
+    scalings = [two["steady_fps"] / one["steady_fps"] for one, two in pairs]
+    scaling = float(np.median(scalings))
     ceiling = floor_scaling(frames[0].rig, cache, jpegs[:FLOOR_SCALING_FRAMES])
     build_ms = single["steady_cpu_ms"]
     stitch_ms = sum(stages[s] for s in STITCH_STAGES)
@@ -208,11 +217,13 @@ def run(source: DataSource, tmp: Path) -> None:
                            f"{1e3 / result['steady_fps']:.1f}", f"{result['steady_fps'] / single['steady_fps']:.2f}"))
     print_table(("build", "frames", "wall s", "start-up s", "frames/s whole", "steady frames/s",
                  "steady wall ms/frame", "x 1 worker"), build_rows)
+    print(f"2 workers over 1 worker, steady frames/s, {len(pairs)} pairs run back to back: "
+          f"{', '.join(f'{x:.2f}' for x in scalings)} (median {scaling:.2f}; the table shows the first pair)")
     print(f"floor, 2 processes at once: {ceiling:.2f}x the frames/s of 1 process alone (this machine's ceiling "
           f"for 2 workers; {min(len(jpegs), FLOOR_SCALING_FRAMES)} frames each)")
     print(f"targets: stitch <= {TARGET_STITCH}x floor (here {stitch_ms / floor_ms:.2f}), build <= {TARGET_BUILD}x "
           f"floor on 1 worker (here {build_ms / floor_ms:.2f}), 2 workers >= {TARGET_SCALING}x 1 worker "
-          f"(here {pool['steady_fps'] / single['steady_fps']:.2f})")
+          f"(here {scaling:.2f}, the median pair)")
 
 
 def main() -> None:
