@@ -198,7 +198,8 @@ def worker(root: Path, shape: CityShape, frames: int) -> dict:
 
 def geos_clips_ms(rasterizers: list, poses: list[np.ndarray]) -> float:
     """CPU ms per frame of the GEOS work no exact label can skip: the devkit's two clips (to the patch, then,
-    turned into its frame, to the local patch) of every record crossing the patch edge, in one call each."""
+    turned into its frame, to the local patch) of every record crossing the patch edge, in one call each. It
+    reads the rasterizer's private layer index (``_layers``) to pick the same records: a bench may."""
     import shapely
 
     from stitcher.sources.map_patch import PatchFrame, apply_affine
