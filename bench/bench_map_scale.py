@@ -202,18 +202,17 @@ def geos_clips_ms(rasterizers: list, poses: list[np.ndarray]) -> float:
     reads the rasterizer's private layer index (``_layers``) to pick the same records: a bench may."""
     import shapely
 
-    from stitcher.sources.map_patch import PatchFrame, apply_affine
+    from stitcher.sources.map_patch import PatchFrame, to_patch_frame
     from stitcher.sources.nuscenes_map import lidar_patch
 
     cpu = time.process_time()
     for rasterizer, pose in zip(rasterizers, poses):
         frame = PatchFrame.of(*lidar_patch(pose), rasterizer.canvas)
-        layers = rasterizer._layers.values()
-        geoms = np.concatenate([layer.geoms[layer.candidates(frame.patch)] for layer in layers])
-        crossing = geoms[frame.split(shapely.bounds(geoms))[1]]
-        pieces = shapely.intersection(crossing, frame.patch)
-        pieces = shapely.transform(pieces[~shapely.is_empty(pieces)], lambda xy: apply_affine(xy, *frame.to_local))
-        shapely.intersection(pieces, frame.local_patch)
+        picked = [(layer, layer.candidates(frame.patch)) for layer in rasterizer._layers.values()]
+        geoms = np.concatenate([layer.geoms[indices] for layer, indices in picked])
+        polygonal = np.repeat([layer.is_polygon for layer, _ in picked], [len(indices) for _, indices in picked])
+        crossing = frame.split(shapely.bounds(geoms))[1]
+        to_patch_frame(geoms[crossing], frame, polygonal[crossing])
     return (time.process_time() - cpu) / len(poses) * 1e3
 
 

@@ -175,8 +175,15 @@ def _polygonal(pieces: np.ndarray, polygonal: np.ndarray) -> np.ndarray:
     out = pieces.copy()
     types = shapely.get_type_id(pieces)
     for k in np.flatnonzero(polygonal & (types != _POLYGON) & (types != _MULTIPOLYGON)):
-        out[k] = MultiPolygon([part for part in shapely.get_parts(pieces[k]) if part.geom_type == "Polygon"])
+        out[k] = polygonal_parts(pieces[k])
     return out
+
+
+def polygonal_parts(geometry: BaseGeometry) -> Polygon | MultiPolygon:
+    """The Polygon parts of a geometry (a collection, a multi-part), as one Polygon or MultiPolygon (empty if
+    it has none): what is left to draw of a clip or a ``make_valid`` repair."""
+    polygons = [part for part in shapely.get_parts(shapely.get_parts(geometry)) if part.geom_type == "Polygon"]
+    return polygons[0] if len(polygons) == 1 else MultiPolygon(polygons)
 
 
 def to_patch_frame(geoms: np.ndarray, frame: PatchFrame, polygonal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -245,10 +252,9 @@ class Runs:
         if not is_polygon:
             cv2.polylines(mask, self.arrays[lo:hi], False, 1, 2)
             return
-        piece = self.piece[lo:hi]
-        bounds = (lo + np.flatnonzero(np.r_[True, piece[1:] != piece[:-1], True])).tolist()
-        exterior = self.exterior.tolist()
+        piece, arrays, exterior = self.piece[lo:hi], self.arrays[lo:hi], self.exterior[lo:hi].tolist()
+        bounds = np.flatnonzero(np.r_[True, piece[1:] != piece[:-1], True]).tolist()
         for start, stop in zip(bounds[:-1], bounds[1:]):
-            cv2.fillPoly(mask, [self.arrays[r] for r in range(start, stop) if exterior[r]], 1)
+            cv2.fillPoly(mask, [arrays[r] for r in range(start, stop) if exterior[r]], 1)
             if not all(exterior[start:stop]):
-                cv2.fillPoly(mask, [self.arrays[r] for r in range(start, stop) if not exterior[r]], 0)
+                cv2.fillPoly(mask, [arrays[r] for r in range(start, stop) if not exterior[r]], 0)

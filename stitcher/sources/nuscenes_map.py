@@ -46,7 +46,8 @@ from shapely.geometry.base import BaseGeometry
 
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
 from stitcher.errors import DataError
-from stitcher.sources.map_patch import PatchBox, PatchFrame, Runs, to_patch_frame, unchanged_by_clipping
+from stitcher.sources.map_patch import (PatchBox, PatchFrame, Runs, polygonal_parts, to_patch_frame,
+                                       unchanged_by_clipping)
 
 PATCH_SIZE_M = (100.0, 100.0)
 CANVAS = (200, 200)
@@ -113,12 +114,6 @@ def patch_devkit_multilinestring() -> None:
     NuScenesMapExplorer.mask_for_lines = staticmethod(_mask_for_lines)
 
 
-def _polygonal_parts(geometry: BaseGeometry) -> Polygon | MultiPolygon:
-    """The Polygon parts of a geometry (a collection, a multi-part), as one Polygon or MultiPolygon."""
-    polygons = [part for part in shapely.get_parts(shapely.get_parts(geometry)) if part.geom_type == "Polygon"]
-    return polygons[0] if len(polygons) == 1 else MultiPolygon(polygons)
-
-
 class _LayerIndex:
     """One map layer's geometries in the devkit's record order, with an STRtree over them.
 
@@ -153,7 +148,7 @@ class _LayerIndex:
         if polygon.is_valid:
             return polygon
         try:
-            fixed = _polygonal_parts(shapely.make_valid(polygon))
+            fixed = polygonal_parts(shapely.make_valid(polygon))
         except GEOSException:  # e.g. an infinite coordinate
             repairs.dropped.setdefault(self.layer, []).append(token)
             return None
