@@ -4,11 +4,13 @@ The import keeps the release's JPEG bytes (header check only) and casts its h5 l
 is reading the two files of a frame; a check by full decoding is shown for contrast. The step rows
 take a frame apart: panorama check, labels (inflated by ``stitcher.h5deflate`` with zlib-ng, or zlib
 where it is missing: the row names which), and the shard write (HDF5 append with gzip-1 labels, then
-the commit's sha256 of the whole file and fsync, per frame; the sha256 alone is shown below it, as it
-bounds what one worker can reach on a CPU without SHA instructions). Files are read
-once before timing (a warm page cache, as a second pass over a local copy sees). Panoramas are
-1.2 MB like the real ones; labels are gzip-9 int64 (NuScenes-360, 6 classes) or int32 (DeepAccident-360,
-17 classes) h5 files, as the authors' tools write them.
+the commit: the sha256 of the whole file, computed while the fsync waits for the disk; per frame). The
+sha256 of that shard file alone is shown below it, and added to the read floor as "best any import can
+do here": work that no import writing the manifest of DESIGN.md section 4 can skip, so it bounds what
+one worker reaches on this CPU (one without SHA instructions hashes at ~180 MB/s). Files are read once
+before timing (a warm page cache, as a second pass over a local copy sees). Panoramas are 1.2 MB like
+the real ones; labels are gzip-9 int64 (NuScenes-360, 6 classes) or int32 (DeepAccident-360, 17
+classes) h5 files, as the authors' tools write them.
 
 Columns: "ms/frame" is wall time per frame of that step alone on one thread; "frames/s per worker" is
 1000 / ms/frame for one worker (for 2 workers: all frames over the wall time, halved); "x read" divides
@@ -17,7 +19,8 @@ worker by the baseline run "import, 1 worker, steady, h5py labels" of the same d
 before it in this process: the same pipeline with the labels read by h5py's own filter pipeline instead
 of ``stitcher.h5deflate`` (as before that module). Import rows are whole runs of the pipeline: 1 worker
 in-process, shard size 256, "whole" from plan to manifest, "steady" between the first and the last
-finished frame (what a long import runs at); 2 workers, shard size 128 (so that both work), steady.
+finished frame (what a long import runs at, less the last shard's commit: with --quick's single shard,
+no commit at all); 2 workers, shard size 128 (so that both work), steady.
 "CPU ms/frame" is this process's CPU time per frame of a steady 1-worker run (in-process, one thread):
 what other jobs on a shared machine inflate less than wall time; 1000 / it is about the frames/s one
 worker reaches on a core of its own. "load" is the 1-minute load average when the row was measured
@@ -29,7 +32,6 @@ worker reaches on a core of its own. "load" is the 1-minute load average when th
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import tempfile
 import time
@@ -43,7 +45,7 @@ from bench_build import one_thread, print_table, timed_build
 from benchlib import load_average
 
 from stitcher.h5deflate import INFLATER
-from stitcher.shards import ShardWriter
+from stitcher.shards import ShardWriter, file_sha256
 from stitcher.sources.release import LABEL_DATASET, ReleaseSource, binary_labels
 from stitcher.synth.release import make_release, release_panorama
 
@@ -82,13 +84,11 @@ def shard_ms(source: ReleaseSource, frames: list, path: Path) -> float:
     return (time.perf_counter() - start) / len(frames) * 1000.0
 
 
-def sha256_ms(source: ReleaseSource, frames: list) -> float:
-    """Wall ms per frame of hashing its panorama and uint8 labels: what the manifest's shard checksum costs."""
-    inputs = [source.panorama(frame) + source.labels(frame).tobytes() for frame in frames]
+def sha256_ms(path: Path, frames: int) -> float:
+    """Wall ms per frame of hashing the committed shard ``path``: what the manifest's checksum costs."""
     start = time.perf_counter()
-    for data in inputs:
-        hashlib.sha256(data).digest()
-    return (time.perf_counter() - start) / len(frames) * 1000.0
+    file_sha256(path)
+    return (time.perf_counter() - start) / frames * 1000.0
 
 
 class H5pyLabels(ReleaseSource):
@@ -126,8 +126,11 @@ def dataset_rows(dataset: str, frames: int, panoramas: list[bytes], tmp: Path) -
         row(f"labels: read + check + uint8 ({INFLATER})", len(planned), per_frame_ms(planned, source.labels))
         row("labels: read + check + uint8 (h5py)", len(planned), per_frame_ms(planned, baseline.labels))
         row("panorama: full decode (not done)", 16, per_frame_ms(planned[:16], decode_check))
-        row("shard: append + commit (sha256, fsync)", len(planned), shard_ms(source, planned, tmp / f"{dataset}.h5"))
-        row("  of which sha256 of the frame's bytes", len(planned), sha256_ms(source, planned))
+        shard = tmp / f"{dataset}.h5"
+        row("shard: append + commit (sha256 during fsync)", len(planned), shard_ms(source, planned, shard))
+        sha256 = sha256_ms(shard, len(planned))
+        row("  of which sha256 of the shard file", len(planned), sha256)
+        row("best any import can do here: read + sha256", len(planned), floor + sha256)
         base = timed_build(baseline, tmp / f"{dataset}-0", tmp / "cache", workers=1, shard_size=SHARD_SIZE)
         row("import, 1 worker, steady, h5py labels", base["frames"], 1000 / base["steady_fps"],
             base_fps=base["steady_fps"], cpu_ms=base["steady_cpu_ms"])
@@ -155,7 +158,8 @@ def main() -> None:
             rows += dataset_rows(dataset, frames, panoramas, Path(tmp))
     print(f"panorama JPEG: {np.mean([len(p) for p in panoramas]) / 1e6:.2f} MB")
     print_table(HEADER, rows)
-    print(f"target: >= {TARGET_FPS:.0f} frames/s per worker (import, steady)")
+    print(f"target: >= {TARGET_FPS:.0f} frames/s per worker (import, 1 worker, whole); the manifest's sha256 of every "
+          "shard is work no import can skip, so the 'best any import' row bounds what this CPU allows")
     print(load_average("end"))
 
 

@@ -15,10 +15,12 @@ import os
 import socket
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 _MARK = ".tmp-"
+T = TypeVar("T")
 
 
 def temporary_path(path: str | os.PathLike) -> Path:
@@ -36,10 +38,22 @@ def stale_temporaries(path: str | os.PathLike) -> list[Path]:
     return sorted(path.parent.glob(f".{path.name}{_MARK}*"))
 
 
-def commit(temporary: Path, path: str | os.PathLike) -> None:
-    """Flush ``temporary`` to disk and rename it to ``path`` (a finished :func:`temporary_path` file)."""
-    with open(temporary, "rb") as handle:
-        os.fsync(handle.fileno())  # the final name must never point at data still in the page cache
+def commit(temporary: Path, path: str | os.PathLike, alongside: Callable[[], T] | None = None) -> T | None:
+    """Flush ``temporary`` to disk and rename it to ``path`` (a finished :func:`temporary_path` file).
+
+    ``alongside`` (e.g. a checksum of the file) runs on this thread while a second one waits for the
+    disk, since it reads what the flush writes out: the two overlap instead of adding up. Its result is
+    returned; if it raises, nothing is renamed.
+    """
+    # the final name must never point at data still in the page cache
+    if alongside is None:
+        _fsync(temporary)
+        result = None
+    else:
+        with ThreadPoolExecutor(1, thread_name_prefix="onebev-fsync") as flusher:
+            flushed = flusher.submit(_fsync, temporary)
+            result = alongside()
+            flushed.result()
     os.replace(temporary, path)
     with contextlib.suppress(OSError):  # make the rename itself durable where the platform allows it
         folder = os.open(Path(path).parent, os.O_RDONLY)
@@ -47,6 +61,13 @@ def commit(temporary: Path, path: str | os.PathLike) -> None:
             os.fsync(folder)
         finally:
             os.close(folder)
+    return result
+
+
+def _fsync(path: Path) -> None:
+    """Wait until ``path``'s data is on disk."""
+    with open(path, "rb") as handle:
+        os.fsync(handle.fileno())
 
 
 def write_atomic(path: str | os.PathLike, writer: Callable[[Path], Any]) -> None:

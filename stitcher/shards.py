@@ -165,8 +165,7 @@ class ShardWriter:
                                       track_times=False)
             self._file.close()
             self._file = None
-            digest = file_sha256(self._tmp)
-            commit(self._tmp, self.path)
+            digest = commit(self._tmp, self.path, alongside=lambda: file_sha256(self._tmp))
         except BaseException:
             self.abort()
             raise

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from stitcher.atomic import stale_temporaries, temporary_path, write_atomic, write_bytes_atomic
+from stitcher.atomic import commit, stale_temporaries, temporary_path, write_atomic, write_bytes_atomic
 from stitcher.shards import MANIFEST_NAME, make_manifest, read_manifest, write_manifest
 
 
@@ -45,6 +45,32 @@ def test_failed_writer_leaves_the_old_file_and_no_temporary(tmp_path) -> None:
     with pytest.raises(RuntimeError, match="killed"):
         write_atomic(target, half_then_fail)
     assert target.read_text() == "old" and stale_temporaries(target) == []
+
+
+def test_commit_runs_alongside_before_the_rename_and_returns_its_result(tmp_path) -> None:
+    target = tmp_path / "shard.h5"
+    temporary = temporary_path(target)
+    temporary.write_bytes(b"frames")
+
+    def checksum() -> bytes:  # what a shard's sha256 does: read the file still under its temporary name
+        assert not target.exists()
+        return temporary.read_bytes()[::-1]
+
+    assert commit(temporary, target, alongside=checksum) == b"semarf"
+    assert target.read_bytes() == b"frames" and not temporary.exists()
+
+
+def test_commit_renames_nothing_when_alongside_fails(tmp_path) -> None:
+    target = tmp_path / "shard.h5"
+    temporary = temporary_path(target)
+    temporary.write_bytes(b"frames")
+
+    def unreadable() -> None:
+        raise OSError("disk error")
+
+    with pytest.raises(OSError, match="disk error"):
+        commit(temporary, target, alongside=unreadable)
+    assert not target.exists() and temporary.read_bytes() == b"frames"
 
 
 def _manifest(frames: int) -> dict:
