@@ -41,9 +41,9 @@ def stale_temporaries(path: str | os.PathLike) -> list[Path]:
 def commit(temporary: Path, path: str | os.PathLike, alongside: Callable[[], T] | None = None) -> T | None:
     """Flush ``temporary`` to disk and rename it to ``path`` (a finished :func:`temporary_path` file).
 
-    ``alongside`` (e.g. a checksum of the file) runs on this thread while a second one waits for the
-    disk, since it reads what the flush writes out: the two overlap instead of adding up. Its result is
-    returned; if it raises, nothing is renamed.
+    ``alongside`` (e.g. a checksum of the file) runs on this thread while a second thread waits for the
+    flush: one reads the page cache, the other waits on the disk, so the two overlap instead of adding
+    up. Its result is returned; if it raises, nothing is renamed.
     """
     # the final name must never point at data still in the page cache
     if alongside is None:
