@@ -84,11 +84,13 @@ class SampleEmbed(nn.Module):
         dim, count = self.proj.out_channels, grid.shape[2]
         taps = self.proj.weight.flatten(2).permute(2, 0, 1).reshape(count * dim, channels)
         with autocast_off(value.device):
+            # unbind, not projected[:, s]: the backward of P*P selects would zero-fill and add P*P full-size
+            # gradients; unbind's stacks them once.
             projected = torch.matmul(taps.float(), value.float().flatten(2)).view(batch, count, dim, height, width)
             tokens = self.proj.bias.float().view(1, dim, 1, 1)
-            for s in range(count):
+            for s, plane in enumerate(projected.unbind(1)):
                 # A (rows, cols) grid per tap keeps grid_sample's vectorised inner loop long.
-                tokens = tokens + F.grid_sample(projected[:, s], grid[:, :, s].view(batch, rows, cols, 2),
+                tokens = tokens + F.grid_sample(plane, grid[:, :, s].view(batch, rows, cols, 2),
                                                 mode="bilinear", padding_mode="zeros", align_corners=False)
         return self.norm(tokens.permute(0, 2, 3, 1))
 

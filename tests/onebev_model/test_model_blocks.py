@@ -216,16 +216,22 @@ def test_sampling_outside_the_map_reads_zeros():
     assert _sample(sampling, value, queries=2).abs().max() == 0
 
 
-def test_sample_embed_equals_conv_over_the_tiled_sample_image():
+def test_sample_embed_equals_conv_over_the_tiled_sample_image_with_its_gradients():
     rows, cols, p, dim, channels = 3, 4, 5, 6, 6
     embed = SampleEmbed(dim, p)
-    value = torch.randn(2, channels, 7, 9)
-    grid = torch.rand(2, rows * cols, p * p, 2) * 2.4 - 1.2  # some samples fall outside the map
+    value = torch.randn(2, channels, 7, 9, requires_grad=True)
+    grid = (torch.rand(2, rows * cols, p * p, 2) * 2.4 - 1.2).requires_grad_()  # some samples fall outside the map
     samples = F.grid_sample(value, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     # The reference's image: row = bev_row*P + i, col = bev_col*P + j, sample index i*P + j.
     image = samples.view(2, dim, rows, cols, p, p).permute(0, 1, 2, 4, 3, 5).reshape(2, dim, rows * p, cols * p)
     expected = embed.norm(F.conv2d(image, embed.proj.weight, embed.proj.bias, stride=p).permute(0, 2, 3, 1))
-    torch.testing.assert_close(embed(value, grid, rows, cols), expected, atol=1e-5, rtol=1e-5)
+    got = embed(value, grid, rows, cols)
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+    weights = torch.randn_like(got)  # a loss that weighs every output differently
+    inputs = (value, grid, embed.proj.weight, embed.proj.bias)
+    for mine, reference in zip(torch.autograd.grad((got * weights).sum(), inputs),
+                               torch.autograd.grad((expected * weights).sum(), inputs)):
+        torch.testing.assert_close(mine, reference, atol=1e-4, rtol=1e-4)
 
 
 def test_normalisations():
