@@ -1,17 +1,11 @@
 """The Triton selective scan: its kernels on CPU under Triton's interpreter, and backend selection.
 
 TRITON_INTERPRET=1 has to be set before triton is imported, so the kernels run in one subprocess
-(`scan_triton_worker.py`) that computes every case's errors against the float64 sequential
-reference; the tests here judge those numbers. The selection tests run in this process and do not
-import triton.
+(`scan_triton_worker.py`, started by this folder's conftest) that computes every case's errors
+against the float64 sequential reference; the tests here judge those numbers (fixture
+`interpreted`). The selection tests run in this process and do not import triton.
 """
 from __future__ import annotations
-
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -21,21 +15,7 @@ from onebev_model.scan import scan_backend, selective_scan_fn
 from tests.onebev_model.scan.scan_triton_worker import CASES, CHUNKED_CASES
 from tests.support import make_inputs
 
-WORKER = Path(__file__).with_name("scan_triton_worker.py")
 FLOAT32_RTOL = 1e-4
-
-
-@pytest.fixture(scope="module")
-def interpreted(tmp_path_factory) -> dict:
-    """The worker's results: {case: {"y": rel. error, "du": ..., "<name>_finite": bool, "dtype": str}, ...}."""
-    out = tmp_path_factory.mktemp("triton") / "results.json"
-    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}
-    env.pop("ONEBEV_SCAN_BACKEND", None)
-    run = subprocess.run([sys.executable, str(WORKER), str(out)], env=env, capture_output=True, text=True,
-                         timeout=600)
-    if run.returncode != 0:
-        pytest.fail(f"{WORKER.name} failed ({run.returncode}):\n{run.stderr[-4000:]}")
-    return json.loads(out.read_text())["results"]
 
 
 def assert_within(errors: dict, rtol: float, names: set[str]) -> None:
