@@ -15,7 +15,7 @@ Columns: ``RSS MB`` is the worker's resident memory (``VmRSS``) after importing 
 loading all four maps and after labelling; ``peak MB`` is ``VmHWM``; ``ms/frame`` is wall and CPU time of
 ``MapRasterizer.labels`` divided by the frames labelled; ``clips ms/f`` is the CPU time per frame, in the same
 worker and on the same poses, of the GEOS work an exact label cannot skip (the devkit's two clips of the
-records crossing the patch edge, alone), and ``x clips`` divides ``CPU ms/f`` by it. Targets: <= 1.5 GB per
+records the rasterizer clips, alone: those crossing the patch edge, and those clipping would change), and ``x clips`` divides ``CPU ms/f`` by it. Targets: <= 1.5 GB per
 worker; CPU per frame <= 10 ms at real size (issue 17), <= 20 ms on the dense map.
 
 Run: ``.venv/bin/python bench/bench_map_scale.py [--quick]``.
@@ -198,8 +198,8 @@ def worker(root: Path, shape: CityShape, frames: int) -> dict:
 
 def geos_clips_ms(rasterizers: list, poses: list[np.ndarray]) -> float:
     """CPU ms per frame of the GEOS work no exact label can skip: the devkit's two clips (to the patch, then,
-    turned into its frame, to the local patch) of every record crossing the patch edge, in one call each. It
-    reads the rasterizer's private layer index (``_layers``) to pick the same records: a bench may."""
+    turned into its frame, to the local patch) of every record the rasterizer must clip, in one call each. It
+    calls the rasterizer's private ``_nearby`` to pick the same records: a bench may."""
     import shapely
 
     from stitcher.sources.map_patch import PatchFrame, to_patch_frame
@@ -208,10 +208,8 @@ def geos_clips_ms(rasterizers: list, poses: list[np.ndarray]) -> float:
     cpu = time.process_time()
     for rasterizer, pose in zip(rasterizers, poses):
         frame = PatchFrame.of(*lidar_patch(pose), rasterizer.canvas)
-        picked = [(layer, layer.candidates(frame.patch)) for layer in rasterizer._layers.values()]
-        geoms = np.concatenate([layer.geoms[indices] for layer, indices in picked])
-        polygonal = np.repeat([layer.is_polygon for layer, _ in picked], [len(indices) for _, indices in picked])
-        crossing = frame.split(shapely.bounds(geoms))[1]
+        _, geoms, polygonal, unclipped = rasterizer._nearby(frame)
+        crossing = frame.split(shapely.bounds(geoms), unclipped)[1]
         to_patch_frame(geoms[crossing], frame, polygonal[crossing])
     return (time.process_time() - cpu) / len(poses) * 1e3
 

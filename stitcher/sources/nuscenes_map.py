@@ -222,12 +222,8 @@ class MapRasterizer:
         devkit draws them in; only the pieces crossing the patch edge are clipped (module ``map_patch``).
         """
         layers = list(self._layers.values())
-        picked = [layer.candidates(frame.patch) for layer in layers]
-        counts = [len(indices) for indices in picked]
-        geoms = np.concatenate([layer.geoms[indices] for layer, indices in zip(layers, picked)])
-        first_piece = np.cumsum([0, *counts])
-        polygonal = np.repeat([layer.is_polygon for layer in layers], counts)
-        unclipped = np.concatenate([layer.unclipped[indices] for layer, indices in zip(layers, picked)])
+        picked, geoms, polygonal, unclipped = self._nearby(frame)
+        first_piece = np.cumsum([0, *(len(indices) for indices in picked)])
         inside, crossing = frame.split(shapely.bounds(geoms), unclipped)
         pieces = np.arange(len(geoms))
         try:
@@ -243,6 +239,18 @@ class MapRasterizer:
             masks[layer.layer] = np.zeros(self.canvas, np.uint8)
             runs[layer.is_polygon].draw(masks[layer.layer], first_piece[k:k + 2], layer.is_polygon)
         return masks
+
+    def _nearby(self, frame: PatchFrame) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """The records of every layer whose box meets the patch, layer after layer in record order: each
+        layer's record indices, then over all of them the geometries, whether each is a polygon, and whether
+        clipping leaves it unchanged (``_LayerIndex.unclipped``)."""
+        layers = self._layers.values()
+        picked = [layer.candidates(frame.patch) for layer in layers]
+        counts = [len(indices) for indices in picked]
+        geoms = np.concatenate([layer.geoms[indices] for layer, indices in zip(layers, picked)])
+        polygonal = np.repeat([layer.is_polygon for layer in layers], counts)
+        unclipped = np.concatenate([layer.unclipped[indices] for layer, indices in zip(layers, picked)])
+        return picked, geoms, polygonal, unclipped
 
     def _culprit(self, layers: list[_LayerIndex], picked: list[np.ndarray], first_piece: np.ndarray,
                  crossing: np.ndarray, frame: PatchFrame, error: GEOSException) -> MapGeometryError:

@@ -13,26 +13,18 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 
 WORKER = Path(__file__).with_name("scan_triton_worker.py")
 
 
-@dataclass
-class _Run:
+class _Run(NamedTuple):
     process: subprocess.Popen
-    folder: Path
-
-    @property
-    def results(self) -> Path:
-        return self.folder / "results.json"
-
-    @property
-    def stderr(self) -> Path:
-        return self.folder / "stderr.txt"
+    results: Path
+    stderr: Path
 
 
 _run: _Run | None = None
@@ -51,14 +43,15 @@ def start_worker() -> _Run:
     if _run is None:
         folder = Path(tempfile.mkdtemp(prefix="onebev-triton-"))
         atexit.register(shutil.rmtree, folder, ignore_errors=True)
+        results, stderr = folder / "results.json", folder / "stderr.txt"
         env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}
         env.pop("ONEBEV_SCAN_BACKEND", None)
         # stderr to a file, not a pipe: nobody reads a pipe until the tests run, and a full one would stall it.
-        with open(folder / "stderr.txt", "w") as stderr:
-            process = subprocess.Popen([sys.executable, str(WORKER), str(folder / "results.json")], env=env,
-                                       stdout=subprocess.DEVNULL, stderr=stderr)
+        with open(stderr, "w") as log:
+            process = subprocess.Popen([sys.executable, str(WORKER), str(results)], env=env,
+                                       stdout=subprocess.DEVNULL, stderr=log)
         atexit.register(process.kill)  # a session that ends before the fixture waits
-        _run = _Run(process, folder)
+        _run = _Run(process, results, stderr)
     return _run
 
 
