@@ -8,7 +8,7 @@ BENCH_ARGS ?=
 # Threads per process for the demo and benches (the machine has 2 cores).
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test test-blas demo bench clean
 
 setup: $(STAMP)
 
@@ -21,6 +21,16 @@ $(STAMP): pyproject.toml
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The library tests under each OpenBLAS kernel family: BLAS/LAPACK results differ in the last bits by
+# CPU, so a test that passes on one kind of machine must pass on all. Not part of `make test`.
+BLAS_CORETYPES := Sandybridge Haswell SkylakeX Zen
+test-blas: setup
+	@failed=; for core in $(BLAS_CORETYPES); do \
+		echo "== OPENBLAS_CORETYPE=$$core"; \
+		OPENBLAS_CORETYPE=$$core $(BIN)/python -m pytest -q -p no:cacheprovider tests/stitcher tests/onebev_model \
+			|| failed="$$failed $$core"; \
+	done; test -z "$$failed" || { echo "failed under:$$failed"; exit 1; }
 
 demo: setup
 	bash demo.sh $(DEMO)

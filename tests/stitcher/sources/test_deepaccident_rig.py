@@ -176,7 +176,8 @@ def test_paper_rig_is_the_authors_input(folded: bool) -> None:
         assert camera.nominal_fov_deg == (110.0 if name == "Camera_Back" else 70.0)
         # K: the stored K itself when plain, its K factor when the axis swap is folded in; the radius
         # offset reads the stored K[0,0], K[1,1] as they are (cx and 0 when folded), as the authors do.
-        np.testing.assert_allclose(camera.intrinsics, pinhole(camera.nominal_fov_deg), rtol=1e-12)
+        expected = pinhole(camera.nominal_fov_deg)
+        np.testing.assert_allclose(camera.intrinsics, expected, rtol=1e-12, atol=1e-12 * abs(expected).max())
         stored = calib[f"intrinsic_{name}"]
         assert camera.stored_focal == (stored[0, 0], stored[1, 1])
         if folded:
@@ -209,7 +210,8 @@ def test_decomposed_centre_is_the_camera_position() -> None:
     rotation = UE_TO_OPTICAL @ ue_rotation(30.0, 5.0).T
     projection = 2.5 * K @ np.c_[rotation, -rotation @ position]  # any positive scale
     K_out, rotation_out, centre = decompose_projection(projection, "Camera_Front")
-    np.testing.assert_allclose(K_out, K, rtol=1e-12)
+    # K's zero entries come out of the RQ factorisation as a few 1e-13 of K's scale, in either sign by CPU.
+    np.testing.assert_allclose(K_out, K, rtol=1e-12, atol=1e-12 * abs(K).max())
     np.testing.assert_allclose(rotation_out, rotation, atol=1e-12)
     np.testing.assert_allclose(centre, position, atol=1e-12)
 
