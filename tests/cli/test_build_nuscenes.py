@@ -242,23 +242,32 @@ def test_an_unknown_camera_lists_the_valid_ones(synth_root, tmp_path) -> None:
     assert ", ".join(NUSCENES_CAMERAS) in result.output and not (tmp_path / "out").exists()
 
 
-def wait_for(predicate, timeout: float = 60.0) -> None:
+def wait_for(predicate, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
         assert time.monotonic() < deadline, "timed out"
         time.sleep(0.01)
 
 
-def test_resume_after_kill_gives_the_same_shards(synth_root, reference_build, tmp_path) -> None:
+def test_resume_after_kill_gives_the_same_shards(broken_root, devkit, reference_build, tmp_path) -> None:
+    # The last frame's CAM_FRONT image is a named pipe nobody writes: the build completes the shards before it and
+    # then blocks reading it, so the kill always lands mid-build, however fast the machine.
+    last = expected_frames(devkit, "mini_val")[-1]
+    image = broken_root / devkit.get("sample_data", devkit.get("sample", last)["data"]["CAM_FRONT"])["filename"]
+    original = image.read_bytes()
+    image.unlink()
+    os.mkfifo(image)
     out = tmp_path / "out"
-    command = [str(Path(sys.executable).parent / "onebev-build"), "nuscenes", *common(synth_root, out)]
+    command = [str(Path(sys.executable).parent / "onebev-build"), "nuscenes", *common(broken_root, out)]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         wait_for(lambda: any((out / ".build" / "done").glob("*.json")) or process.poll() is not None)
-        assert process.poll() is None, "the build finished before it could be killed"
+        assert process.poll() is None, "the build ended although it cannot read its last frame"
         os.killpg(process.pid, signal.SIGKILL)
     finally:
         process.wait()
+    image.unlink()
+    image.write_bytes(original)
     assert not (out / "manifest.json").exists()
     for path in shard_files(out):  # whatever carries a final name is a complete shard
         with h5py.File(path, "r") as h5:
@@ -268,7 +277,7 @@ def test_resume_after_kill_gives_the_same_shards(synth_root, reference_build, tm
     stale.parent.mkdir(exist_ok=True)
     stale.write_bytes(b"left by a killed writer")
 
-    result = build(*common(synth_root, out))
+    result = build(*common(broken_root, out))
     assert result.exit_code == 0, result.output
     assert f"{len(done_before)} already complete" in result.output
     assert not stale.exists()
