@@ -192,20 +192,34 @@ def levelled(pose: np.ndarray) -> np.ndarray:
 
 
 def independent_mask(records: list[dict], pose: np.ndarray, prefix: str) -> tuple[np.ndarray, np.ndarray]:
-    """(cells whose centre lies in a footprint, cells whose centre is within 1e-6 m of an edge) of a class."""
-    i, j = np.meshgrid(np.arange(200), np.arange(200), indexing="ij")
-    local = np.stack([-50 + 0.5 * i, -50 + 0.5 * j, np.zeros_like(i, float), np.ones_like(i, float)], -1)
-    centres = (local.reshape(-1, 4) @ pose.T)[:, :2]
-    inside = np.zeros(len(centres), bool)
-    near_edge = np.zeros(len(centres), bool)
+    """(cells Lift-Splat-Shoot's ``get_binimg`` sets for a class's boxes, cells a rounding tie could flip).
+
+    Written from LSS's rule, not from the module under test: the devkit's ``Box`` is moved into the lidar
+    frame by the inverse pose, its bottom corners go to grid coordinates with LSS's ``bx`` (the first cell's
+    centre) and ``dx`` (the cell size) as ``round((p - bx + dx / 2) / dx)``, x and y are swapped and
+    ``cv2.fillPoly`` fills them, box by box. A corner within 1e-6 cells of a rounding tie is drawn both ways.
+    """
+    dx = np.array([0.5, 0.5])
+    bx = np.array([-50.0, -50.0]) + dx / 2
+    mask, ambiguous = np.zeros((200, 200), np.uint8), np.zeros((200, 200), bool)
+    inverse = Quaternion(matrix=pose[:3, :3]).inverse
     for record in records:
         if not record["category_name"].startswith(prefix):
             continue
-        corners = Box(record["translation"], record["size"], Quaternion(record["rotation"])).corners()
-        footprint = shapely.Polygon(corners[:2, [2, 3, 7, 6]].T)  # the four bottom corners, in order
-        inside |= shapely.contains_xy(footprint, centres[:, 0], centres[:, 1])
-        near_edge |= shapely.distance(footprint.exterior, shapely.points(centres)) < 1e-6
-    return inside.reshape(200, 200), near_edge.reshape(200, 200)
+        box = Box(record["translation"], record["size"], Quaternion(record["rotation"]))
+        box.translate(-pose[:3, 3])
+        box.rotate(inverse)
+        grid = (box.bottom_corners()[:2].T - bx + dx / 2) / dx
+        points = np.round(grid).astype(np.int32)[:, ::-1]
+        cv2.fillPoly(mask, [points], 1)
+        tie = np.abs(grid - np.floor(grid) - 0.5) < 1e-6
+        if tie.any():
+            other = np.where(tie, np.where(np.round(grid) > grid, np.floor(grid), np.ceil(grid)), np.round(grid))
+            this, alternative = np.zeros_like(mask), np.zeros_like(mask)
+            cv2.fillPoly(this, [points], 1)
+            cv2.fillPoly(alternative, [other.astype(np.int32)[:, ::-1]], 1)
+            ambiguous |= this != alternative
+    return mask.astype(bool), ambiguous
 
 
 def reference_stitch(table: LookupTable, images: list[np.ndarray]) -> np.ndarray:

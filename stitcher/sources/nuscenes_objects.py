@@ -9,8 +9,9 @@ are dropped (Cross-View Transformers' vehicle benchmark uses 2).
 The footprints use the map labels' grid exactly (``stitcher.sources.nuscenes_map``, DESIGN.md
 section 3): the patch is centred on LIDAR_TOP and turned with the yaw of the lidar x-axis, cell
 ``[i, j]`` has its centre at lidar ``(x, y) = (-50 + 0.5 i, -50 + 0.5 j)`` m (where the devkit's
-``get_map_mask`` puts pixel centres), and a cell is set when its centre lies in the box's footprint
-(edges included). Box height, roll and pitch are ignored, as the map patch ignores the lidar's.
+``get_map_mask`` puts pixel centres). A footprint is drawn as Lift-Splat-Shoot draws it: its four corners
+rounded to the nearest cell, then ``cv2.fillPoly`` (:func:`rasterize_boxes`). Box height, roll and pitch are
+ignored, as the map patch ignores the lidar's.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
@@ -96,7 +98,12 @@ def frame_boxes(annotations: list[Mapping[str, Any]], choice: ObjectLabels) -> n
 
 def rasterize_boxes(boxes: np.ndarray, lidar2global: np.ndarray, *, canvas: tuple[int, int] = CANVAS,
                     patch_size_m: tuple[float, float] = PATCH_SIZE_M) -> np.ndarray:
-    """Filled box footprints in the map labels' layout, one channel per object class.
+    """Filled box footprints in the map labels' layout, one channel per object class, by Lift-Splat-Shoot's rule.
+
+    Each box's four bottom corners are put in grid coordinates (cell ``i`` has its centre at ``i``), rounded
+    to the nearest cell and filled with ``cv2.fillPoly``, one box at a time, as Lift-Splat-Shoot's
+    ``get_binimg`` does (and as the devkit draws map polygons), so vehicle and pedestrian IoUs compare with
+    the tables of LSS, CVT and BEVFusion.
 
     Args:
         boxes: (n, 6) rows of :func:`frame_boxes`.
@@ -110,44 +117,32 @@ def rasterize_boxes(boxes: np.ndarray, lidar2global: np.ndarray, *, canvas: tupl
     """
     (cx, cy, patch_h, patch_w), angle_deg = lidar_patch(lidar2global, patch_size_m=patch_size_m)
     size_i, size_j = canvas[1], canvas[0]
-    step_i, step_j = patch_w / size_i, patch_h / size_j
     out = np.zeros((len(NUSCENES_OBJECT_CLASSES), size_i, size_j), np.uint8)
     if not len(boxes):
         return out
-    angle = math.radians(angle_deg)
-    cos_a, sin_a = math.cos(angle), math.sin(angle)
-    cls, gx, gy, width, length, yaw = boxes.T
-    # The box centres in the patch frame (lidar x right, y forward), then the cells their circles can reach.
-    bx = cos_a * (gx - cx) + sin_a * (gy - cy)
-    by = -sin_a * (gx - cx) + cos_a * (gy - cy)
-    reach = np.array([math.hypot(w, l) / 2 for w, l in zip(width.tolist(), length.tolist())])
-    i0, i1 = _cell_spans(bx, reach, step_i, patch_w, size_i)
-    j0, j1 = _cell_spans(by, reach, step_j, patch_h, size_j)
-    keep = (i0 < i1) & (j0 < j1)
-    if not keep.any():
-        return out
-    cls, length, width, bx, by, i0, i1, j0, j1 = (a[keep] for a in (cls, length, width, bx, by, i0, i1, j0, j1))
-    # All boxes at once, each in a window of the largest box's size; cells past its own span are masked.
-    i = i0[:, None] + np.arange((i1 - i0).max())  # (n, wi)
-    j = j0[:, None] + np.arange((j1 - j0).max())  # (n, wj)
-    px = (i * step_i - patch_w / 2 - bx[:, None])[:, :, None]
-    py = (j * step_j - patch_h / 2 - by[:, None])[:, None, :]
-    turn = [yaw_k - angle for yaw_k in yaw[keep].tolist()]
-    cos_b = np.array([math.cos(t) for t in turn])[:, None, None]
-    sin_b = np.array([math.sin(t) for t in turn])[:, None, None]
-    along = px * cos_b + py * sin_b
-    across = py * cos_b - px * sin_b
-    inside = ((np.abs(along) <= length[:, None, None] / 2) & (np.abs(across) <= width[:, None, None] / 2)
-              & (i < i1[:, None])[:, :, None] & (j < j1[:, None])[:, None, :])
-    box, wi, wj = np.nonzero(inside)
-    out[cls.astype(np.intp)[box], i[box, wi], j[box, wj]] = 1
+    for cls, cells in zip(boxes[:, CLASS].astype(np.intp), box_corner_cells(boxes, cx, cy, math.radians(angle_deg),
+                                                                           patch_w / size_i, patch_h / size_j,
+                                                                           (patch_w / 2, patch_h / 2))):
+        # fillPoly takes (x, y) = (column, row) points: (j, i) draws straight into the [i, j] layout.
+        cv2.fillPoly(out[cls], [cells[:, ::-1]], 1)
     return out
 
 
-def _cell_spans(centre: np.ndarray, reach: np.ndarray, step: float, extent: float, cells: int
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """[first, stop) cell indices whose centres lie within ``reach`` of ``centre`` on one axis, clipped; one
-    pair per box."""
-    first = np.ceil((centre - reach + extent / 2) / step).astype(np.intp)
-    stop = np.floor((centre + reach + extent / 2) / step).astype(np.intp) + 1
-    return np.maximum(first, 0), np.minimum(stop, cells)
+def box_corner_cells(boxes: np.ndarray, cx: float, cy: float, angle: float, step_i: float, step_j: float,
+                     half_extent: tuple[float, float]) -> np.ndarray:
+    """(n, 4, 2) int32 (i, j) grid cells of each box's four footprint corners, rounded to the nearest cell.
+
+    The patch frame is centred on (cx, cy) global metres and turned by ``angle`` (radians, the lidar x-axis
+    counter-clockwise from global x); cell ``(i, j)`` has its centre at patch ``(i * step_i, j * step_j) -
+    half_extent``.
+    """
+    _, gx, gy, width, length, yaw = boxes.T
+    along = np.array([1, 1, -1, -1])[None, :] * (length / 2)[:, None]
+    across = np.array([1, -1, -1, 1])[None, :] * (width / 2)[:, None]
+    cos_y, sin_y = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    corner_x = gx[:, None] + along * cos_y - across * sin_y - cx
+    corner_y = gy[:, None] + along * sin_y + across * cos_y - cy
+    cos_a, sin_a = math.cos(angle), math.sin(angle)
+    u = (cos_a * corner_x + sin_a * corner_y + half_extent[0]) / step_i
+    v = (-sin_a * corner_x + cos_a * corner_y + half_extent[1]) / step_j
+    return np.stack([u, v], axis=-1).round().astype(np.int32)

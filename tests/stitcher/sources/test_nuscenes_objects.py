@@ -1,9 +1,8 @@
 """Object channels of nuScenes-360 (``--classes map+objects``) against an independent rasterisation.
 
-The reference here never uses the module's own geometry: the devkit's ``Box`` gives each annotation's
-corners in global metres, shapely's point-in-polygon test says which cell centres they enclose, and
-the cell centres come from the lidar pose through DESIGN.md section 3 (cell ``[i, j]`` at lidar
-``(-50 + 0.5 i, -50 + 0.5 j)`` m).
+The reference here never uses the module's own geometry: the devkit's ``Box`` is moved into the lidar
+frame and rasterised by Lift-Splat-Shoot's rule as LSS writes it (``tests.support.independent_mask``):
+its bottom corners rounded to grid cells with LSS's ``bx``/``dx``, then ``cv2.fillPoly``.
 """
 
 from __future__ import annotations
@@ -68,7 +67,8 @@ def test_truck_bicycle_pedestrian_and_animal_at_known_places() -> None:
     vehicle, pedestrian = labels
     truck = vehicle[:, :100].nonzero()  # j < 100: behind
     assert truck[0].min() > 100  # i > 100: to the right
-    assert abs(vehicle[:, :100].sum() * 0.25 - 2.6 * 10.2) < 4  # about its area, in 0.25 m^2 cells
+    # About its area grown by half a cell each side (fillPoly sets the cells its edges cross), in 0.25 m^2 cells.
+    assert abs(vehicle[:, :100].sum() * 0.25 - (2.6 + 0.5) * (10.2 + 0.5)) < 4
     assert vehicle[:100, 100:].sum() > 0  # the bicycle, left and ahead
     assert pedestrian.sum() > 0 and pedestrian[:, :100].sum() == 0
     # Nothing around the animal at (-8.3, -25.6) m: i ~ 83, j ~ 49
@@ -81,8 +81,23 @@ def test_a_box_at_the_ego_position_lands_at_the_grid_centre() -> None:
     vehicle = rasterize_boxes(frame_boxes([car], ObjectLabels()), pose)[0]
     cells = np.argwhere(vehicle)
     assert cells.mean(axis=0).tolist() == [100.0, 100.0]
-    # 2.2 m across (lidar x, axis i) and 4.2 m along (lidar y, axis j), 0.5 m cells, edges included.
+    # 2.2 m across (lidar x, axis i): corners at cells 100 -+ 2.2, rounded to 98 and 102; 4.2 m along (lidar y,
+    # axis j): 100 -+ 4.2 -> 96 and 104; fillPoly sets the corner cells too.
     assert np.ptp(cells[:, 0]) == 4 and np.ptp(cells[:, 1]) == 8
+
+
+def test_lss_rule_sets_more_cells_than_centres_inside() -> None:
+    """A car-sized box: rounding its corners outward-or-inward and filling edges included covers more cells
+    than the old "centre inside the footprint" rule, about what LSS-style labels hold."""
+    pose = lidar_pose(0.0, 0.0, 0.0)
+    car = annotation("vehicle.car", pose, (10.1, 20.3), 1.9, 4.6, 17.0)
+    vehicle = rasterize_boxes(frame_boxes([car], ObjectLabels()), pose)[0]
+    i, j = np.meshgrid(np.arange(200), np.arange(200), indexing="ij")
+    x, y = -50 + 0.5 * i - 10.1, -50 + 0.5 * j - 20.3
+    turn = math.radians(17.0)
+    centre_inside = ((np.abs(x * math.cos(turn) + y * math.sin(turn)) <= 2.3)
+                     & (np.abs(-x * math.sin(turn) + y * math.cos(turn)) <= 0.95))
+    assert (vehicle.astype(bool) >= centre_inside).all() and vehicle.sum() > 1.1 * centre_inside.sum()
 
 
 def test_min_visibility_drops_less_visible_boxes() -> None:
@@ -106,7 +121,7 @@ def test_min_visibility_drops_less_visible_boxes() -> None:
                                                  "animal"]),
                                 st.floats(-60, 60), st.floats(-60, 60), st.floats(0.2, 12), st.floats(0.2, 20),
                                 st.floats(-180, 180)), max_size=6))
-def test_footprints_equal_point_in_polygon_of_cell_centres(lidar, boxes) -> None:
+def test_footprints_equal_lift_splat_shoot_rasterisation(lidar, boxes) -> None:
     pose = lidar_pose(*lidar)
     records = [annotation(cat, pose, (x, y), w, length, yaw) for cat, x, y, w, length, yaw in boxes]
     assert_matches_independent(records, pose)
