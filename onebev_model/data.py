@@ -75,9 +75,14 @@ class ShardDataset(Dataset):
         shift_augment: bool = False,
         mirror_augment: bool = False,
         seed: int = 0,
+        bev_size: tuple[int, int] | None = None,
+        range_m: Sequence[float] | None = None,
     ):
         self.paths = [Path(path) for path, _ in shards]
         self.classes = tuple(classes)
+        self.bev_size = None if bev_size is None else tuple(bev_size)
+        self.range_m = None if range_m is None else tuple(range_m)
+        """The grid's (X, Y) cells and [xmin, xmax, ymin, ymax] metres, from the manifest; None when unknown."""
         self.input_size = tuple(input_size)
         self.shift_augment = shift_augment
         self.mirror_augment = mirror_augment
@@ -92,7 +97,8 @@ class ShardDataset(Dataset):
         manifest = read_manifest(data_dir)
         paths = manifest_shards(manifest, data_dir, split)
         frames = [entry["frames"] for entry in manifest["splits"][split]["shards"]]
-        return cls(list(zip(paths, frames)), manifest["classes"], input_size, **options)
+        return cls(list(zip(paths, frames)), manifest["classes"], input_size, bev_size=manifest["bev"]["size"],
+                   range_m=manifest["bev"]["range_m"], **options)
 
     def __getstate__(self) -> dict[str, object]:
         """What a worker receives: everything but the open HDF5 readers, which each process opens itself."""

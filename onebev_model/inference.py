@@ -111,16 +111,20 @@ class EvalReport:
     split: str
     classes: tuple[str, ...]
     scores: dict[str, Any]
-    """:meth:`BevIoU.summary` of the network."""
+    """:meth:`SplitScores.summary` of the network (per-threshold and per-ring IoU included)."""
     prior: dict[str, Any] | None
-    """:meth:`BevIoU.summary` of the prior baseline, or None."""
+    """:meth:`SplitScores.summary` of the prior baseline, or None."""
 
     def table(self) -> str:
-        """Per-class IoU in percent: the network at its best thresholds and at 0.5, the prior at its best."""
-        rows = {"OneBEV IoU@max": (self.scores["iou@max"], self.scores["miou@max"]),
-                "OneBEV IoU@0.5": (self.scores["iou@0.5"], self.scores["miou@0.5"])}
-        if self.prior is not None:
-            rows["prior IoU@max"] = (self.prior["iou@max"], self.prior["miou@max"])
+        """Per-class IoU in percent: the network and the prior at their best thresholds (the paper's number,
+        picked on this split) and at 0.5 (fixed in advance), then the network's IoU@max by distance ring."""
+        rows = {}
+        for name, scores in (("OneBEV", self.scores), ("prior", self.prior)):
+            if scores is not None:
+                rows[f"{name} IoU@max"] = (scores["iou@max"], scores["miou@max"])
+                rows[f"{name} IoU@0.5"] = (scores["iou@0.5"], scores["miou@0.5"])
+        for ring, scores in self.scores.get("rings", {}).items():
+            rows[f"OneBEV IoU@max {ring}"] = (scores["iou@max"], scores["miou@max"])
         return format_table(self.classes, rows)
 
     def to_dict(self) -> dict[str, Any]:

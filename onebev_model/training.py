@@ -33,7 +33,7 @@ from onebev_model.checkpointing import (
     capture_rng, checkpoint_config, copy_atomic, load_checkpoint, restore_rng, save_atomic,
 )
 from onebev_model.data import ShardDataset, shard_loader, worker_error_message
-from onebev_model.metrics import BevIoU
+from onebev_model.metrics import SplitScores, ring_masks
 from onebev_model.training_config import TrainConfig
 from stitcher.atomic import write_text_atomic
 from stitcher.errors import DataError, OneBevError
@@ -166,9 +166,10 @@ def evaluate(
     prior: torch.Tensor | None = None,
     runtime: Runtime | None = None,
     reporter: Reporter | None = None,
-) -> tuple[BevIoU, BevIoU | None]:
-    """Score ``model`` on ``dataset`` with the paper's metric; with ``prior`` (C, X, Y), score the
-    constant prediction "each class's mean training mask" on the same frames as a baseline.
+) -> tuple[SplitScores, SplitScores | None]:
+    """Score ``model`` on ``dataset`` with the paper's metric, over the whole grid and by distance ring when
+    the dataset knows its metric range; with ``prior`` (C, X, Y), score the constant prediction "each class's
+    mean training mask" on the same frames as a baseline.
 
     Under a distributed ``runtime`` each rank scores every world_size-th frame and the counts are
     summed, so every rank returns the full-split result.
@@ -182,7 +183,8 @@ def evaluate(
     frames = Subset(dataset, range(runtime.rank, len(dataset), runtime.world_size))
     loader = shard_loader(frames, batch_size=batch_size, num_workers=num_workers, pin_memory=device.type == "cuda")
     num_classes = len(dataset.classes)
-    scores, baseline = BevIoU(num_classes), BevIoU(num_classes)
+    rings = None if dataset.range_m is None else ring_masks(dataset.bev_size, dataset.range_m)
+    scores, baseline = SplitScores(num_classes, rings), SplitScores(num_classes, rings)
     was_training = model.training
     model.eval()
     for batch in reporter.progress(batches(loader), len(loader), "eval"):
@@ -198,8 +200,8 @@ def evaluate(
     return scores, (baseline if prior is not None else None)
 
 
-def _summed_over_ranks(metric: BevIoU, runtime: Runtime) -> BevIoU:
-    total = BevIoU(metric.tp.shape[0], metric.thresholds.tolist())
+def _summed_over_ranks(metric: SplitScores, runtime: Runtime) -> SplitScores:
+    total = metric.empty_like()
     counts = all_reduce(metric.counts().to(runtime.device), runtime).cpu()
     frames = all_reduce(torch.tensor(metric.frames, device=runtime.device), runtime)
     total.add_counts(counts, int(frames))

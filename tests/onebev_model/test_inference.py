@@ -72,7 +72,21 @@ def test_eval_report_holds_the_prior_only_when_asked(toy, trained):
     assert with_prior.scores == plain.scores
     assert with_prior.to_dict()["prior"] == with_prior.prior and with_prior.prior != with_prior.scores
     assert with_prior.to_dict()["checkpoint"] == str(trained.path) and with_prior.to_dict()["split"] == "val"
-    assert len(with_prior.table().splitlines()) == 4 and len(plain.table().splitlines()) == 3
+    # Header, IoU@max and IoU@0.5 of each scorer, then the network's IoU@max in each of the three rings.
+    assert len(with_prior.table().splitlines()) == 8 and len(plain.table().splitlines()) == 6
+    assert "OneBEV IoU@max 0-20m" in plain.table() and "prior IoU@0.5" in with_prior.table()
+
+
+def test_eval_json_holds_every_threshold_and_ring(toy, trained):
+    record = evaluate_split(trained, toy, "val", num_workers=0).to_dict()
+    by_threshold = record["iou_by_threshold"]
+    assert list(by_threshold) == list(NUSCENES_CLASSES)
+    for name in NUSCENES_CLASSES:
+        assert list(by_threshold[name]) == ["0.35", "0.40", "0.45", "0.50", "0.55", "0.60", "0.65"]
+        assert max(by_threshold[name].values()) == record["iou@max"][name]
+        assert by_threshold[name]["0.50"] == record["iou@0.5"][name]
+    assert list(record["rings"]) == ["0-20m", "20-35m", "35-50m"]
+    assert all(ring["frames"] == record["frames"] for ring in record["rings"].values())
 
 
 def test_the_baseline_needs_a_label_prior(toy, tmp_path):

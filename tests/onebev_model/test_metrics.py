@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onebev_model.metrics import THRESHOLDS, BevIoU, format_table
+from onebev_model.metrics import RING_EDGES_M, THRESHOLDS, BevIoU, SplitScores, format_table, ring_masks
 
 EPS = 1e-7
 
@@ -82,3 +82,36 @@ def test_table_shows_percentages_per_class():
     header, row = table.splitlines()
     assert header.split() == ["road", "lane", "mIoU"]
     assert row.split() == ["model", "50.0", "25.0", "37.5"]
+
+
+def test_rings_split_the_grid_by_distance_from_the_ego():
+    rings = ring_masks((200, 200), (-50.0, 50.0, -50.0, 50.0))
+    assert list(rings) == ["0-20m", "20-35m", "35-50m"]
+    stacked = torch.stack(list(rings.values())).int()
+    assert stacked.sum(0).max() == 1  # disjoint
+    # Cell i is centred at -50 + 0.5 i m: cell 100 is the ego, cell 140 is 20 m away, cell 199 49.5 m.
+    assert rings["0-20m"][100, 100] and rings["0-20m"][139, 100] and rings["20-35m"][140, 100]
+    assert rings["35-50m"][199, 100] and rings["35-50m"][100, 1] and not rings["35-50m"][100, 0]  # 50 m: outside
+    assert not stacked[:, 0, 0].any()  # a corner, 70.7 m away
+    covered = stacked.sum(0).bool()
+    assert covered.float().mean() == pytest.approx(torch.pi * 50**2 / 100**2, abs=0.01)
+    assert RING_EDGES_M == (0.0, 20.0, 35.0, 50.0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_ring_counts_add_up_to_the_grid_inside_50_m(seed):
+    generator = torch.Generator().manual_seed(seed)
+    rings = ring_masks((40, 40), (-50.0, 50.0, -50.0, 50.0))
+    inside = torch.stack(list(rings.values())).any(0)
+    probs = torch.rand(3, 2, 40, 40, generator=generator) * inside
+    truth = (torch.rand(3, 2, 40, 40, generator=generator) > 0.5).float() * inside
+    scores = SplitScores(2, rings)
+    scores.update(probs, truth)
+    # Outside the rings nothing is predicted or true, so the rings' TP/FP/FN sum to the whole grid's.
+    counts = scores.counts()
+    assert torch.equal(counts[1:].sum(0), counts[0])
+    merged = scores.empty_like()
+    merged.add_counts(counts, scores.frames)
+    assert merged.summary(["a", "b"]) == scores.summary(["a", "b"])
+    assert set(scores.summary(["a", "b"])["rings"]) == set(rings)
