@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import click
 
 from cli.errors import BadFlag, OneLineCommand, check_split, user_error
 from cli.progress import ProgressBar
+from cli.version import version_option
 from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help
 from onebev_model.training import saved_config, train
 from stitcher.errors import OneBevError
+from stitcher.preview import learning_chart
 
 
 def _override_options(command):
@@ -48,6 +51,7 @@ def _config_from_flags(base: TrainConfig, given: dict[str, str]) -> TrainConfig:
 
 
 @click.command(cls=OneLineCommand, context_settings={"max_content_width": 110})
+@version_option
 @click.option("--data", type=click.Path(path_type=Path, file_okay=False), required=True,
               help="shard folder written by onebev-build (holds manifest.json)")
 @click.option("--config", "preset", default=None, metavar="NAME",
@@ -91,5 +95,19 @@ def main(data: Path, preset: str | None, run_dir: Path, device: str, resume: boo
     except OneBevError as error:
         raise user_error(error) from None
     if summary:
-        click.echo(f"val mIoU@max {100 * summary['miou@max']:.1f} after epoch {summary['epoch']} "
+        click.echo(f"{cfg.val_split} mIoU@max {100 * summary['miou@max']:.1f} after epoch {summary['epoch']} "
                    f"(prior baseline {100 * summary['prior_miou@max']:.1f}); checkpoints in {run_dir}")
+        click.echo(f"learning curve: {draw_learning_curve(run_dir)}")
+
+
+def draw_learning_curve(run_dir: Path) -> Path:
+    """RUN/learning.png from the run's evaluations (RUN/metrics.jsonl) and its record (RUN/config.json)."""
+    record = json.loads((run_dir / "config.json").read_text())
+    evaluations = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
+    out = run_dir / "learning.png"
+    try:
+        learning_chart(record["dataset"], record["classes"], evaluations, out,
+                       f"{run_dir.name}: {record['train']['val_split']} during training")
+    except OneBevError as error:
+        raise user_error(error) from None
+    return out

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 NORMALIZATIONS = ("imagenet", "reference")
+REFERENCE_POINTS = ("learned", "pillars")
 
 
 def _pair(value: int | tuple[int, int] | list[int], field: str) -> tuple[int, int]:
@@ -74,6 +75,14 @@ class ModelConfig:
     """(rows, cols) of the returned logits; ``None`` = ``bev_size``, otherwise bilinear upsampling."""
     sampling_locations: int = 5
     """P: reference points per BEV query, each with P offsets, so P*P image samples per query."""
+    reference_points: str = "learned"
+    """Where the MVT's reference points start: ``learned`` from the position encoding alone (the authors'),
+    ``pillars`` at each cell's vertical pillar projected into the panorama, then corrected by learning
+    (:mod:`onebev_model.pillar_anchors`)."""
+    bev_range_m: float = 50.0
+    """Half the BEV grid's side in metres (the ``pillars`` geometry): 50 nuScenes-360, 48 DeepAccident-360."""
+    camera_height_m: float = 1.55
+    """Height of the panorama's centre above the ground in metres (the ``pillars`` geometry)."""
     mvt_layers: int = 4
     """Number of Mamba View Transformation layers (sampling + VSSM each)."""
     mvt_depth: int = 2
@@ -97,6 +106,11 @@ class ModelConfig:
         self._validate()
 
     def _validate(self) -> None:
+        if self.reference_points not in REFERENCE_POINTS:
+            raise ValueError(f"model config: reference_points must be one of {REFERENCE_POINTS}, "
+                             f"got {self.reference_points!r}")
+        if self.bev_range_m <= 0 or self.camera_height_m <= 0:
+            raise ValueError("model config: bev_range_m and camera_height_m must be positive")
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"model config: normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
         if len(self.pixel_mean) != 3 or len(self.pixel_std) != 3 or min(self.pixel_std) <= 0:
@@ -154,6 +168,9 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "mvt_layers": 1,
         "mvt_depth": 1,
         "head_channels": (32, 32),
+        # A small network on little data cannot discover the view geometry alone (issue 25's reference runs
+        # learnt the average layout): its reference points start on the cells' pillars.
+        "reference_points": "pillars",
     },
 }
 

@@ -222,12 +222,23 @@ def keep_log_rows(path: Path, keep, *, jsonl: bool) -> None:
 
 
 def open_tensorboard(run_dir: Path):
-    """A TensorBoard writer under RUN/tensorboard when the package is installed, else None."""
+    """A TensorBoard writer under RUN/tensorboard when the package is installed, else None.
+
+    TensorBoard is optional logging: an installed one that cannot open (a mismatched protobuf, an unwritable
+    folder, ...) gives a one-line warning and None, never a failed training run.
+    """
     if importlib.util.find_spec("tensorboard") is None:
         return None
-    from torch.utils.tensorboard import SummaryWriter
+    try:
+        from torch.utils.tensorboard import SummaryWriter
 
-    return SummaryWriter(str(run_dir / "tensorboard"))
+        return SummaryWriter(str(run_dir / "tensorboard"))
+    except Exception as error:  # anything at all: see the docstring
+        import warnings
+
+        first_line = next(iter(str(error).strip().splitlines()), "")
+        warnings.warn(f"TensorBoard logging is off: {type(error).__name__}: {first_line}", stacklevel=2)
+        return None
 
 
 def saved_config(run_dir: str | Path) -> TrainConfig:
@@ -319,9 +330,9 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
                       + (f"; --pretrained {pretrained} is not loaded over its weights" if pretrained else ""))
     raw_model = model
     if runtime.distributed:
-        # outnorm of backbone stage 0 feeds nothing (spec 1.1): tell DDP some parameters get no grad.
-        model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                        find_unused_parameters=True)
+        # Every trainable parameter gets a gradient (the unused stage-0 outnorm is frozen, spec 1.1), so DDP
+        # needs no search for unused ones (an extra graph walk each step).
+        model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
     # ---- logs: config.json once, CSV of losses, metrics.jsonl per evaluation
     loss_log, metrics_log = run_dir / "train_log.csv", run_dir / "metrics.jsonl"
@@ -402,8 +413,9 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
             scores, baseline = evaluate(raw_model, val_set, batch_size=cfg.eval_batch_size,
                                         num_workers=cfg.num_workers, device=device, autocast=autocast,
                                         prior=prior, runtime=runtime, reporter=reporter)
+            prior_scores = baseline.summary(classes)
             summary = {"epoch": epoch, "step": step, **scores.summary(classes),
-                       "prior_miou@max": baseline.summary(classes)["miou@max"]}
+                       "prior_miou@max": prior_scores["miou@max"], "prior_iou@max": prior_scores["iou@max"]}
             reporter.info(f"epoch {epoch}: mean loss {sum(epoch_losses) / len(epoch_losses):.4f}, "
                           f"val mIoU@max {100 * summary['miou@max']:.1f} (prior {100 * summary['prior_miou@max']:.1f})")
             if master:
@@ -413,7 +425,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
                     tensorboard.add_scalar("val/miou@max", summary["miou@max"], step)
 
         # ---- checkpoint: gather every rank's RNG state, rank 0 writes, the others wait
-        improved = evaluated and summary["miou@max"] > best_miou
+        improved = evaluated and cfg.keep_best and summary["miou@max"] > best_miou
         if improved:
             best_miou = summary["miou@max"]
         rng_states = [capture_rng()]

@@ -32,6 +32,7 @@ MODEL_OPTIONS: dict[str, str] = {
     "input_size": "network input H x W in pixels, e.g. 180x3200",
     "normalization": "model input normalisation, imagenet or reference",
     "drop_path_rate": "backbone stochastic depth rate",
+    "reference_points": "where the view transformation's reference points start: learned or pillars",
 }
 """The :class:`ModelConfig` fields that have a command-line flag (``--input-size``, ...), with its help."""
 
@@ -76,6 +77,9 @@ class TrainConfig:
     train_split: str = field(default="train", metadata=_help("split trained on"))
     val_split: str = field(default="val", metadata=_help("split evaluated after each epoch"))
     eval_every: int = field(default=1, metadata=_help("evaluate and keep best.pt every N epochs (0 = never)"))
+    keep_best: bool = field(
+        default=True, metadata=_help("keep RUN/best.pt by val mIoU (false: val is only scored, a held-out curve)")
+    )
     pretrained_backbone: bool = False
     """The run starts from ImageNet VMamba-T weights: training then needs ``--pretrained FILE``
     (``--from-scratch`` sets this False, and the record says so)."""
@@ -136,7 +140,7 @@ class TrainConfig:
 
 def _upgrade_v01(values: dict[str, typing.Any], model: dict[str, typing.Any] | None) -> dict[str, typing.Any]:
     """A version 0.1 training record in the current layout (see :meth:`TrainConfig.from_dict`)."""
-    chosen = {name: values.pop(name) for name in MODEL_OPTIONS}
+    chosen = {name: values.pop(name, None) for name in MODEL_OPTIONS}  # 0.1 had the first three
     name = values.pop("model")
     if model is None:
         model = dataclasses.asdict(preset_config(name, **{k: v for k, v in chosen.items() if v is not None}))

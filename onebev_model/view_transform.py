@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from onebev_model.model_config import ModelConfig
+from onebev_model.pillar_anchors import pillar_anchors
 from onebev_model.position import sine_position_encoding
 from onebev_model.precision import autocast_off
 from onebev_model.vss import VSSStage, drop_path_schedule, init_vssm_weights
@@ -24,13 +25,15 @@ def _linear_fp32(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
 class MVTSampling(nn.Module):
     """Where each BEV query samples the feature map (P*P locations), and the value map it samples.
 
-    P reference points come from the query's positional encoding alone (a learned anchor set per cell);
-    the query content moves each of them by P offsets, given in feature-map pixels. Sample (i, j) is
-    reference point j displaced by offset group i, flat index i*P + j. The sampling itself happens in
-    :class:`SampleEmbed`, fused with the embedding that consumes it.
+    P reference points come from the query's positional encoding alone (a learned anchor set per cell, the
+    authors' design), or, given ``anchors`` (Q, P, 2) in (0, 1), from those geometric positions corrected by
+    the same learned function of the position encoding, which then starts at zero
+    (:mod:`onebev_model.pillar_anchors`). The query content moves each reference point by P offsets, given in
+    feature-map pixels. Sample (i, j) is reference point j displaced by offset group i, flat index i*P + j.
+    The sampling itself happens in :class:`SampleEmbed`, fused with the embedding that consumes it.
     """
 
-    def __init__(self, dim: int, points: int):
+    def __init__(self, dim: int, points: int, anchors: torch.Tensor | None = None):
         super().__init__()
         self.points = points
         self.sampling_points = nn.Linear(dim, 2 * points)
@@ -39,6 +42,11 @@ class MVTSampling(nn.Module):
         for linear in (self.sampling_points, self.sampling_offsets, self.value_proj):
             nn.init.xavier_uniform_(linear.weight)
             nn.init.zeros_(linear.bias)
+        # Not part of the state dict: derived from the config, so checkpoints keep the authors' keys.
+        self.register_buffer("anchor_logits", None if anchors is None else torch.logit(anchors.float()).unsqueeze(0),
+                             persistent=False)
+        if anchors is not None:
+            nn.init.zeros_(self.sampling_points.weight)
 
     def forward(self, query: torch.Tensor, value: torch.Tensor, pos: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -53,9 +61,13 @@ class MVTSampling(nn.Module):
         value = self.value_proj(value.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
         # Locations in fp32 even under autocast: a bf16 x coordinate is off by ~1 pixel at W_f = 400.
         with autocast_off(query.device):
-            ref = torch.sigmoid(_linear_fp32(self.sampling_points, pos)).view(1, queries, 1, p, 2)
+            ref_logits = _linear_fp32(self.sampling_points, pos).view(1, queries, p, 2)
+            if self.anchor_logits is not None:
+                ref_logits = ref_logits + self.anchor_logits
+            ref = torch.sigmoid(ref_logits).view(1, queries, 1, p, 2)
             offsets = _linear_fp32(self.sampling_offsets, query)
-            offsets = offsets.view(batch, queries, p, p, 2) / offsets.new_tensor([width, height])
+            # linspace(width, height, 2) is [width, height] made on the device: no blocking host-to-device copy.
+            offsets = offsets.view(batch, queries, p, p, 2) / torch.linspace(width, height, 2, device=offsets.device)
             grid = (2 * (ref + offsets) - 1).view(batch, queries, p * p, 2)
         return value, grid
 
@@ -114,9 +126,9 @@ class MVTVSSM(nn.Module):
 class MVTLayer(nn.Module):
     """One view-transformation layer: ``VSSM(Sampling(query, features, pos))``, no residual around it."""
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig, anchors: torch.Tensor | None = None):
         super().__init__()
-        self.sampling = MVTSampling(config.embed_dims, config.sampling_locations)
+        self.sampling = MVTSampling(config.embed_dims, config.sampling_locations, anchors)
         self.vssm = MVTVSSM(config)
 
     def forward(self, query: torch.Tensor, value: torch.Tensor, pos: torch.Tensor, rows: int, cols: int
@@ -128,14 +140,19 @@ class MambaViewTransform(nn.Module):
     """Panorama features (B, C, H_f, W_f) -> BEV features (B, C, rows, cols).
 
     Learned BEV queries (one embedding per cell, shared by all samples) pass through ``mvt_layers`` MVT
-    layers; a layer's output is only the next layer's query (it predicts the next offsets).
+    layers; a layer's output is only the next layer's query (it predicts the next offsets). With
+    ``config.reference_points == "pillars"`` every layer's reference points start at the cells' pillars.
     """
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.rows, self.cols = config.bev_size
         self.bev_embedding = nn.Embedding(self.rows * self.cols, config.embed_dims)
-        self.layers = nn.ModuleList(MVTLayer(config) for _ in range(config.mvt_layers))
+        anchors = None
+        if config.reference_points == "pillars":
+            anchors = pillar_anchors(self.rows, self.cols, config.sampling_locations, config.bev_range_m,
+                                     config.camera_height_m)
+        self.layers = nn.ModuleList(MVTLayer(config, anchors) for _ in range(config.mvt_layers))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         batch, channels = features.shape[:2]

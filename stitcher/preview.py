@@ -260,6 +260,43 @@ def ratio_chart(dataset: str, classes: Sequence[str], pixel_ratio: np.ndarray, p
     save_png(fig, out_path)
 
 
+@_default_style
+def learning_chart(dataset: str, classes: Sequence[str], evaluations: Sequence[dict], out_path: str | Path,
+                   title: str) -> None:
+    """Write a learning curve: held-out mIoU@max (left) and each class's IoU@max (right) against optimiser steps,
+    each with its prior baseline as a flat dashed line of the same colour.
+
+    ``evaluations`` are training's evaluation records (``RUN/metrics.jsonl`` lines): ``step``, ``miou@max``,
+    ``iou@max`` per class, ``prior_miou@max`` and ``prior_iou@max`` per class.
+    """
+    if not evaluations:
+        raise OneBevError(f"{out_path}: no evaluation to draw a learning curve from")
+    colours = palette(dataset, classes) / 255
+    steps = [record["step"] for record in evaluations]
+    fig = Figure(figsize=(1300 / _DPI, 520 / _DPI), dpi=_DPI)
+    overall, per_class = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.5]})
+    last = evaluations[-1]
+    overall.plot(steps, [100 * r["miou@max"] for r in evaluations], "o-", color="black", label="model")
+    overall.axhline(100 * last["prior_miou@max"], color="black", linestyle="--", label="prior baseline")
+    overall.set_title("mIoU@max")
+    for c, name in enumerate(classes):
+        per_class.plot(steps, [100 * r["iou@max"][name] for r in evaluations], "o-", color=colours[c],
+                       markersize=3, label=name)
+        if "prior_iou@max" in last:
+            per_class.axhline(100 * last["prior_iou@max"][name], color=colours[c], linestyle="--", linewidth=0.8)
+    per_class.set_title("IoU@max per class (dashed: its prior)")
+    for ax in (overall, per_class):
+        ax.set_xlabel("optimiser steps")
+        ax.set_ylabel("%")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    overall.legend(fontsize=9)
+    per_class.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
+    fig.suptitle(title, fontsize=12)
+    fig.subplots_adjust(left=0.06, right=0.86, bottom=0.12, top=0.86, wspace=0.2)
+    save_png(fig, out_path)
+
+
 def _percent_text(value: float) -> str:
     """A bar label: one decimal, but a tiny non-zero ratio keeps one significant digit (0 means none)."""
     if value == 0:

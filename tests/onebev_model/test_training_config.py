@@ -42,7 +42,8 @@ def test_model_flags_set_the_network_and_training_flags_the_rest():
 def test_another_model_preset_keeps_the_runs_model_options():
     cfg = resolve("tiny", {"model": "onebev-deepaccident", "input_size": "32x512"})
     assert cfg.model_preset == "onebev-deepaccident"
-    assert cfg.model == preset_config("onebev-deepaccident", input_size=(32, 512), drop_path_rate=0.0)
+    assert cfg.model == preset_config("onebev-deepaccident", input_size=(32, 512), drop_path_rate=0.0,
+                                      reference_points="pillars")  # tiny's, a model option
 
 
 def test_bad_model_values_are_refused_when_resolved():
