@@ -11,6 +11,7 @@ import numpy as np
 
 from cli.errors import OneLineCommand, check_split, user_error
 from cli.progress import ProgressBar
+from cli.version import version_option
 from onebev_model.metrics import format_table
 from stitcher.atomic import write_text_atomic
 from stitcher.compare import Comparison, compare_shard_sets, plot_psnr
@@ -60,6 +61,7 @@ def format_comparison(comparison: Comparison) -> str:
 
 
 @click.command(cls=OneLineCommand)
+@version_option
 @click.argument("a", type=click.Path(path_type=Path, file_okay=False))
 @click.argument("b", type=click.Path(path_type=Path, file_okay=False))
 @click.option("--split", "splits", multiple=True, help="Split to compare (repeatable) [default: every common one].")

@@ -8,12 +8,14 @@ import click
 
 from cli.errors import OneLineCommand, check_split, user_error
 from cli.progress import ProgressBar
+from cli.version import version_option
 from onebev_model.inference import evaluate_split, load_trained
 from onebev_model.training import pick_device
 from stitcher.errors import OneBevError
 
 
 @click.command(cls=OneLineCommand)
+@version_option
 @click.option("--data", type=click.Path(path_type=Path, file_okay=False), required=True,
               help="shard folder written by onebev-build")
 @click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True,

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from cli.errors import OneLineCommand, check_split, user_error
+from cli.version import version_option
 from onebev_model.inference import load_trained, predict_image, predict_image_file, predict_stored_frame
 from onebev_model.training import pick_device
 from stitcher.equirect import equirect_to_panorama
@@ -29,6 +30,7 @@ def _load_equirect(path: Path, yaw_deg: float) -> tuple[np.ndarray, str]:
 
 
 @click.command(cls=OneLineCommand)
+@version_option
 @click.option("--checkpoint", type=click.Path(path_type=Path, dir_okay=False), required=True,
               help="RUN/best.pt or RUN/last.pt written by onebev-train")
 @click.option("--pano", type=click.Path(path_type=Path, dir_okay=False), default=None,

@@ -7,11 +7,13 @@ from pathlib import Path
 import click
 
 from cli.errors import OneLineCommand, check_split, user_error
+from cli.version import version_option
 from stitcher.errors import OneBevError
 from stitcher.preview import preview_frame
 
 
 @click.command(cls=OneLineCommand)
+@version_option
 @click.argument("out_dir", type=click.Path(path_type=Path))
 @click.option("--split", default="val", show_default=True, help="Split of the shard set.")
 @click.option("--index", type=click.IntRange(min=0), default=0, show_default=True,

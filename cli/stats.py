@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from cli.errors import OneLineCommand, check_split, user_error
+from cli.version import version_option
 from stitcher.errors import OneBevError
 from stitcher.preview import ratio_chart
 from stitcher.stats import ALL_SPLITS, DatasetStats, raw_deepaccident_stats, shard_set_stats
@@ -30,6 +31,7 @@ def format_report(stats: DatasetStats) -> str:
 
 
 @click.command(cls=OneLineCommand)
+@version_option
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--split", default=ALL_SPLITS, show_default=True,
               help="Split to count, or 'all' (with --raw: train and val).")

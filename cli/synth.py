@@ -10,6 +10,7 @@ import click
 
 from cli.errors import OneLineGroup, user_error
 from cli.progress import ProgressBar
+from cli.version import version_option
 from stitcher.errors import OneBevError
 
 if TYPE_CHECKING:
@@ -55,6 +56,7 @@ def _run(make: Callable[..., dict], unit: str, preview: str | None, sheet: Calla
 
 
 @click.group(cls=OneLineGroup)
+@version_option
 def main() -> None:
     """Write a small procedurally generated dataset in a real dataset's on-disk format."""
 
