@@ -24,12 +24,23 @@ Frame = Callable[[np.random.Generator], tuple[np.ndarray, np.ndarray]]
 """Makes one frame from the set's random generator: a (H, W, 3) BGR uint8 panorama and its uint8 label."""
 
 
+NOISE_TILE = 256
+"""Side of the square of sensor noise drawn per panorama and repeated over it."""
+
+
 def photo_like_panorama(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
-    """A BGR uint8 image with smooth structure plus sensor-like noise (JPEG cost depends on content)."""
+    """A BGR uint8 image with smooth structure plus sensor-like noise (JPEG cost depends on content).
+
+    The noise (Gaussian, sigma 6) is drawn for one ``NOISE_TILE`` square and repeated: every 8x8 JPEG
+    block still holds noise, so encoding costs what it did with noise drawn per pixel, while a 600x9600
+    frame draws 0.2 M numbers instead of 17 M (0.02-0.03 s a frame instead of 0.25-0.7 s on a busy
+    2-core machine).
+    """
     coarse = rng.integers(0, 256, size=(max(1, height // 20), max(1, width // 20), 3), dtype=np.uint8)
     smooth = cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
-    noise = rng.normal(0, 6, size=smooth.shape)
-    return np.clip(smooth + noise, 0, 255).astype(np.uint8)
+    tile = np.rint(rng.normal(0, 6, size=(NOISE_TILE, NOISE_TILE, 3))).astype(np.int16)
+    noise = np.tile(tile, (-(-height // NOISE_TILE), -(-width // NOISE_TILE), 1))[:height, :width]
+    return cv2.add(smooth, noise, dtype=cv2.CV_8U)  # saturating: clipped to 0..255
 
 
 def write_procedural_shards(out_dir: str | Path, frames: dict[str, int], *, dataset: str, classes: Sequence[str],

@@ -11,7 +11,15 @@ then solves the adjoint g_t = C_t gy_t + a_{t+1} g_{t+1} with a reverse associat
 a_s g_s (s = the chunk's first step) into the previous chunk. a_t h_{t-1} is taken as h_t - x_t, so
 no division by a decay is ever needed (every factor lies in (0, 1] since A <= 0 and delta >= 0).
 dB and dC sum over a group's channels, i.e. over programs: each program adds its block's sum with
-`tl.atomic_add`; dA sums over the batch through a per-batch partial result.
+`tl.atomic_add` (relaxed: nothing reads them before the kernel ends, so no ordering is needed); dA
+sums over the batch through a per-batch partial result.
+
+Registers: both kernels run 8 warps a program (16 elements of each block tensor per thread), and the
+backward uses up the recomputed states before its adjoint scan, so that they are not live across it.
+With Triton's default 4 warps the backward needed more than the 255 registers a thread may hold at the
+model's launches and spilled 40-84 bytes per thread to local memory; now it takes at most 240 and
+spills nothing (sm_90, Triton 3.6 and 3.9). `bench/triton_registers.py` compiles both kernels for
+sm_90 at the paper presets' launches, on a CPU, and prints the counts.
 
 Kernels compute in the tensors' dtype (float32 for every model input; the float64 path exists for
 gradcheck). Without CUDA the kernels run only under Triton's interpreter (TRITON_INTERPRET=1 set
@@ -19,6 +27,7 @@ before triton is imported), which the tests use.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import NamedTuple
 
@@ -32,6 +41,8 @@ from torch import Tensor
 MIN_STEPS, MAX_STEPS = 16, 128
 # Elements of one (channels, N, T) block: bounds the registers a program needs.
 _BLOCK_ELEMENTS = 4096
+# Warps per program: 16 elements of each block tensor per thread (see the module docstring).
+NUM_WARPS = 8
 
 
 @triton.jit
@@ -117,12 +128,17 @@ def _backward_kernel(
         first_step = t[None, None, :] == 0
         _, states = tl.associative_scan((a, tl.where(first_step, x + a * h[:, :, None], x)), axis=2,
                                         combine_fn=_linear_combine)
+        # The states are used up (dC, a_t h_{t-1}) and of a only the first step kept before the adjoint
+        # scan, so neither is live across it: fewer registers (see the module docstring).
+        dC = tl.sum(states * gy[:, None, :], axis=0)
+        tl.atomic_add(dC_ptr + state_rows[:, None] * length + steps[None, :], dC, mask=state_mask, sem="relaxed")
         decayed_prev = states - x  # a_t h_{t-1}
+        a_first = tl.sum(tl.where(first_step, a, 0.0), axis=2)
         a_next = tl.exp(delta_next[:, None, :] * A[:, :, None])
         source = C[None, :, :] * gy[:, None, :]
         source = tl.where(t[None, None, :] == T - 1, source + carry[:, :, None], source)
         _, adjoint = tl.associative_scan((a_next, source), axis=2, combine_fn=_linear_combine, reverse=True)
-        carry = tl.sum(tl.where(first_step, a * adjoint, 0.0), axis=2)
+        carry = a_first * tl.sum(tl.where(first_step, adjoint, 0.0), axis=2)
 
         g_dot_b = tl.sum(adjoint * B[None, :, :], axis=1)
         through_decay = adjoint * decayed_prev
@@ -131,20 +147,19 @@ def _backward_kernel(
         tl.store(ddelta_ptr + rows[:, None] + steps[None, :], ddelta, mask=t_ok[None, :])
         dA += tl.sum(through_decay * delta[:, None, :], axis=2)
         dB = tl.sum(adjoint * drive[:, None, :], axis=0)
-        dC = tl.sum(states * gy[:, None, :], axis=0)
-        tl.atomic_add(dB_ptr + state_rows[:, None] * length + steps[None, :], dB, mask=state_mask)
-        tl.atomic_add(dC_ptr + state_rows[:, None] * length + steps[None, :], dC, mask=state_mask)
+        tl.atomic_add(dB_ptr + state_rows[:, None] * length + steps[None, :], dB, mask=state_mask, sem="relaxed")
     tl.store(dA_ptr + (batch * dim + d[:, None]) * N + n[None, :], dA, mask=n_ok[None, :])
 
 
-class _Launch(NamedTuple):
-    """Block sizes and grid of one scan: T steps per chunk, BLOCK_D channels per program."""
+class Launch(NamedTuple):
+    """Block sizes, grid and warps of one scan: T steps per chunk, BLOCK_D channels per program."""
 
     steps: int
     n_chunks: int
     block_d: int
     n_pad: int
     grid: tuple[int, int]
+    num_warps: int
 
 
 def steps_per_chunk(chunk: int) -> int:
@@ -152,14 +167,23 @@ def steps_per_chunk(chunk: int) -> int:
     return min(MAX_STEPS, max(MIN_STEPS, triton.next_power_of_2(chunk)))
 
 
-def _launch(u: Tensor, A: Tensor, B: Tensor, chunk: int) -> _Launch:
-    batch, dim, length = u.shape
-    per_group = dim // B.shape[1]
+def launch_config(batch: int, dim: int, groups: int, n_state: int, length: int, chunk: int) -> Launch:
+    """How both kernels are launched for a scan of u (batch, dim, L) with B (batch, groups, N, L)."""
+    per_group = dim // groups
     steps = steps_per_chunk(chunk)
-    n_pad = triton.next_power_of_2(A.shape[1])
+    n_pad = triton.next_power_of_2(n_state)
     # A block never straddles two groups: the largest power of two dividing per_group, within budget.
     block_d = min(per_group & -per_group, max(1, _BLOCK_ELEMENTS // (n_pad * steps)))
-    return _Launch(steps, math.ceil(length / steps), block_d, n_pad, (batch, dim // block_d))
+    return Launch(steps, math.ceil(length / steps), block_d, n_pad, (batch, dim // block_d), NUM_WARPS)
+
+
+def _launch(u: Tensor, A: Tensor, B: Tensor, chunk: int) -> Launch:
+    return launch_config(*u.shape[:2], B.shape[1], A.shape[1], u.shape[2], chunk)
+
+
+def on_device(x: Tensor) -> contextlib.AbstractContextManager:
+    """x's CUDA device made current for a launch: Triton launches on the current device, not on the tensors'."""
+    return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
 
 
 def forward(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, chunk: int) -> tuple[Tensor, Tensor]:
@@ -169,10 +193,11 @@ def forward(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, chunk: in
     launch = _launch(u, A, B, chunk)
     y = torch.empty_like(u)
     h_entry = u.new_empty(batch, dim, launch.n_chunks, A.shape[1])
-    _forward_kernel[launch.grid](
-        u, delta, A, B, C, y, h_entry, dim, B.shape[1], length, launch.n_chunks,
-        N=A.shape[1], N_PAD=launch.n_pad, BLOCK_D=launch.block_d, T=launch.steps,
-    )
+    with on_device(u):
+        _forward_kernel[launch.grid](
+            u, delta, A, B, C, y, h_entry, dim, B.shape[1], length, launch.n_chunks,
+            N=A.shape[1], N_PAD=launch.n_pad, BLOCK_D=launch.block_d, T=launch.steps, num_warps=launch.num_warps,
+        )
     return y, h_entry
 
 
@@ -186,8 +211,9 @@ def backward(
     du, ddelta = torch.empty_like(u), torch.empty_like(u)
     dA = u.new_empty(batch, dim, A.shape[1])
     dB, dC = torch.zeros_like(B), torch.zeros_like(C)
-    _backward_kernel[launch.grid](
-        gy, u, delta, A, B, C, h_entry, du, ddelta, dA, dB, dC, dim, B.shape[1], length, launch.n_chunks,
-        N=A.shape[1], N_PAD=launch.n_pad, BLOCK_D=launch.block_d, T=launch.steps,
-    )
+    with on_device(u):
+        _backward_kernel[launch.grid](
+            gy, u, delta, A, B, C, h_entry, du, ddelta, dA, dB, dC, dim, B.shape[1], length, launch.n_chunks,
+            N=A.shape[1], N_PAD=launch.n_pad, BLOCK_D=launch.block_d, T=launch.steps, num_warps=launch.num_warps,
+        )
     return du, ddelta, dA.sum(0), dB, dC

@@ -81,3 +81,35 @@ def test_eval_forward_is_deterministic_and_batch_independent(batch):
         second = model(images[1:])
     torch.testing.assert_close(both[1:], second, atol=1e-4, rtol=1e-4)
     assert not torch.allclose(both[0], both[1])  # the prediction depends on the image
+
+
+def test_tensorboard_writer_logs_what_training_adds(tmp_path):
+    """The writer `train` opens when tensorboard is installed: its scalars read back from the event file."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from onebev_model.training import open_tensorboard
+
+    writer = open_tensorboard(tmp_path)
+    for step, loss in enumerate([0.5, 0.25], start=1):
+        writer.add_scalar("train/loss", loss, step)
+    writer.close()
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    assert [(e.step, e.value) for e in events.Scalars("train/loss")] == [(1, 0.5), (2, 0.25)]
+
+
+def test_tensorboard_that_cannot_open_is_a_one_line_warning(tmp_path, monkeypatch):
+    pytest.importorskip("tensorboard")
+    import torch.utils.tensorboard
+
+    from onebev_model.training import open_tensorboard
+
+    def broken(log_dir: str):
+        raise TypeError("Descriptors cannot be created directly.\nIf this call came from a _pb2.py file ...")
+
+    monkeypatch.setattr(torch.utils.tensorboard, "SummaryWriter", broken)
+    with pytest.warns(UserWarning) as warned:
+        assert open_tensorboard(tmp_path) is None
+    assert [str(w.message) for w in warned] == [
+        "TensorBoard logging is off: TypeError: Descriptors cannot be created directly."]

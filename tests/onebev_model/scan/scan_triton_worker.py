@@ -5,7 +5,9 @@
 `tests/onebev_model/scan/test_triton_scan.py` starts this in a subprocess, because TRITON_INTERPRET must be
 set before triton is imported and must not leak into the rest of the test run. Every case is a float32 scan
 (forward and the gradients of <y, w> for a random w) compared with the float64 sequential reference;
-the worker only measures, the tests decide.
+the worker only measures, the tests decide. The contended cases give every B/C group several programs, so
+that dB and dC are sums of `tl.atomic_add`s, as at the model's shapes (the interpreter runs the programs one
+after another: the sums are tested, not the contention).
 
 Speed: the interpreter runs a scan with a custom combine function one element at a time in Python
 (~0.3 ms per element: minutes for these cases). `log_depth_scan` replaces that loop by log2(T)
@@ -45,6 +47,22 @@ CASES = [Case(n, g, e, s) for n in LENGTHS for g in (1, 2) for e in (False, True
 CHUNK_SIZE = {1: None, 7: None, 64: 16, 257: 128, 1000: 128}
 CHUNKED_CASES = {"L257-default-chunk": (257, None)}
 DIM, N_STATE, BATCH = 4, 3, 2  # N = 3 pads to 4 inside the kernels: the state mask is exercised
+
+
+class Contended(NamedTuple):
+    """A scan whose B/C groups are each shared by several programs, so dB and dC go through `tl.atomic_add`."""
+
+    dim: int
+    groups: int
+    length: int
+    chunk: int
+
+
+# N = 16, the model's. T = 32 with blocks of 8 channels (4 programs per group, the last chunk padded), and the
+# model's own launch at T = 128 (blocks of 2 channels, 4 programs per group).
+CONTENDED_CASES = {"contended-T32-block8": Contended(64, 2, 200, 32),
+                   "contended-T128-block2": Contended(32, 4, 300, 128)}
+CONTENDED_N_STATE = 16
 
 
 def log_depth_scan(self, inputs):
@@ -109,6 +127,35 @@ def errors(inputs64: dict, softplus: bool, dtype=None, **kwargs) -> dict[str, fl
     return result
 
 
+def contended_cases() -> dict[str, object]:
+    """Every contended case's errors, with the programs its launch gives each group (what the tests assert on)."""
+    from tests.support import make_inputs
+
+    from onebev_model.scan import triton_scan
+
+    results: dict[str, object] = {}
+    for name, case in CONTENDED_CASES.items():
+        inputs = make_inputs(BATCH, case.dim, case.groups, CONTENDED_N_STATE, case.length, softplus=True, seed=11)
+        launch = triton_scan.launch_config(BATCH, case.dim, case.groups, CONTENDED_N_STATE, case.length, case.chunk)
+        results[name] = {**errors(inputs, softplus=True, chunk_size=case.chunk),
+                         "programs_per_group": case.dim // case.groups // launch.block_d}
+    return results
+
+
+def device_guard() -> dict[str, object]:
+    """What `triton_scan.on_device` enters for a tensor on cuda:1 (built, not entered: no GPU here) and on the CPU."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from onebev_model.scan import triton_scan
+
+    cuda = triton_scan.on_device(SimpleNamespace(is_cuda=True, device=torch.device("cuda", 1)))
+    cpu = triton_scan.on_device(torch.zeros(1))
+    return {"cuda_guard": type(cuda).__module__ + "." + type(cuda).__qualname__, "cuda_index": cuda.idx,
+            "cpu_guard": type(cpu).__qualname__}
+
+
 def special_cases(stock_scan) -> dict[str, object]:
     """float64 exactness, bf16 inputs, large steps, and the interpreter's own scan (`stock_scan`) against ours."""
     import torch
@@ -164,7 +211,11 @@ def main(out: Path) -> None:
         results[name] = errors(case_inputs(length, 2, True, True, seed=1), True, chunk_size=chunk)
         seconds[name] = time.perf_counter() - start
     start = time.perf_counter()
+    results.update(contended_cases())
+    seconds["contended"] = time.perf_counter() - start
+    start = time.perf_counter()
     results.update(special_cases(stock_scan))
+    results["device_guard"] = device_guard()
     seconds["special"] = time.perf_counter() - start
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps({"results": results, "seconds": seconds}, indent=1))

@@ -12,7 +12,7 @@ import torch
 
 import onebev_model.scan as scan
 from onebev_model.scan import scan_backend, selective_scan_fn
-from tests.onebev_model.scan.scan_triton_worker import CASES, CHUNKED_CASES
+from tests.onebev_model.scan.scan_triton_worker import CASES, CHUNKED_CASES, CONTENDED_CASES
 from tests.support import make_inputs
 
 FLOAT32_RTOL = 1e-4
@@ -40,6 +40,19 @@ def test_float32_forward_and_gradients_match_float64_reference(interpreted: dict
 @pytest.mark.parametrize("name", list(CHUNKED_CASES))
 def test_default_chunk_matches_reference(interpreted: dict, name: str) -> None:
     assert_within(interpreted[name], FLOAT32_RTOL, gradient_names(True))
+
+
+@pytest.mark.parametrize("name", list(CONTENDED_CASES))
+def test_programs_sharing_a_group_accumulate_its_gradients(interpreted: dict, name: str) -> None:
+    """Several programs per B/C group: dB and dC are the sums of their `tl.atomic_add`s (the model's case)."""
+    errors = dict(interpreted[name])
+    assert errors.pop("programs_per_group") >= 4
+    assert_within(errors, FLOAT32_RTOL, gradient_names(True))
+
+
+def test_kernels_launch_under_the_tensors_device(interpreted: dict) -> None:
+    assert interpreted["device_guard"] == {"cuda_guard": "torch.cuda.device", "cuda_index": 1,
+                                           "cpu_guard": "nullcontext"}
 
 
 def test_float64_kernels_are_exact_to_rounding(interpreted: dict) -> None:
