@@ -13,7 +13,9 @@ import click
 
 from cli.errors import BadFlag, OneLineGroup, user_error
 from cli.progress import ProgressBar
-from stitcher.build import (CODECS, BuildOptions, BuildSummary, Part, PreparedBuild, prepare_build, run_build,
+from cli.version import version_option
+from stitcher.build import (CODECS, BuildEstimate, BuildOptions, BuildSummary, Part, PreparedBuild,
+                            check_free_space, estimate_build, format_bytes, free_bytes, prepare_build, run_build,
                             write_manifest_only)
 from stitcher.camera_subset import CameraSubset
 from stitcher.classes import DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS
@@ -66,12 +68,23 @@ def build_options(command: Callable) -> Callable:
         click.option("--manifest-only", is_flag=True,
                      help="Only write manifest.json (once every part has finished)."),
     ]
+    command = plan_options(command)
     for option in reversed(options):
         command = option(command)
     return command
 
 
+def plan_options(command: Callable) -> Callable:
+    """Add ``--dry-run`` and ``--no-space-check`` (``onebev-build`` and ``onebev-import dataset``)."""
+    command = click.option("--no-space-check", is_flag=True,
+                           help="Build even when the estimate says the output does not fit in the free space.")(command)
+    return click.option("--dry-run", is_flag=True,
+                        help="Print the plan (frames and shards per split, rigs) and an estimate of output size and "
+                             "build time from a few frames built in memory; write nothing into --out.")(command)
+
+
 @click.group(cls=OneLineGroup)
+@version_option
 def main() -> None:
     """Build a OneBEV benchmark: 600x9600 panoramas + BEV labels in HDF5 shards with a manifest.
 
@@ -130,8 +143,10 @@ def deepaccident(root: Path, **common) -> None:
 def build_from_flags(make_source: Callable[[Geometry, CameraSubset], DataSource], camera_names: tuple[str, ...],
                      *, out: Path, splits: str | None, workers: int | None, shard_size: int, geometry: str,
                      cameras: str | None, codec: str, quality: int, limit: int | None, skip_bad: bool, part: Part,
-                     cache_dir: Path | None, manifest_only: bool, sphere_radius: str | None = None) -> None:
-    """Plan, build this part and print the summary; every OneBevError becomes a one-line error.
+                     cache_dir: Path | None, manifest_only: bool, dry_run: bool, no_space_check: bool,
+                     sphere_radius: str | None = None) -> None:
+    """Plan, check the free space, build this part and print the summary (``dry_run``: print the plan and
+    its estimate instead); every OneBevError becomes a one-line error.
 
     ``geometry`` and ``sphere_radius`` are the flags' text, resolved here into the one geometry object
     that ``make_source`` and the build options receive; ``cameras`` is checked against the dataset's
@@ -145,13 +160,25 @@ def build_from_flags(make_source: Callable[[Geometry, CameraSubset], DataSource]
                                **({"workers": workers} if workers else {}))
         chosen = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
         prepared = prepare_build(make_source(chosen_geometry, kept), out, options=options, splits=chosen)
+        warned: list[str] = []
+
+        def warn(text: str) -> None:  # once a command: the estimate and the build may meet the same problem
+            if not warned:
+                warned.append(text)
+                click.echo(f"warning: {text}", err=True)
+
         if manifest_only:
             write_manifest_only(prepared)
             click.echo(f"wrote {prepared.out_dir / 'manifest.json'}")
             return
+        if dry_run:
+            click.echo(format_plan(prepared, estimate_build(prepared, warn=warn)))
+            return
+        if not no_space_check:
+            check_free_space(prepared, warn=warn)
         click.echo(_plan_line(prepared), err=True)
         with ProgressBar(unit="frame", total=prepared.todo_frames) as bar:
-            summary = run_build(prepared, progress=bar.advance)
+            summary = run_build(prepared, progress=bar.advance, warn=warn)
     except OneBevError as error:
         raise user_error(error) from None
     click.echo(format_summary(prepared, summary))
@@ -164,13 +191,45 @@ def _plan_line(prepared: PreparedBuild) -> str:
             f"{len(prepared.todo)} to build ({prepared.todo_frames} frames)")
 
 
+def _table(rows: list[tuple[str, ...]]) -> list[str]:
+    """Rows as aligned lines: the first column left-aligned, the others right-aligned."""
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    return ["  ".join(cell.rjust(w) if i else cell.ljust(w) for i, (cell, w) in enumerate(zip(row, widths)))
+            for row in rows]
+
+
+def _duration(seconds: float) -> str:
+    """``12.3 s``, ``4.5 min`` or ``6.7 h``."""
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    return f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
+
+
+def format_plan(prepared: PreparedBuild, estimate: BuildEstimate) -> str:
+    """``--dry-run``: frames and shards per split, rigs, then the estimate of size and time and the free space."""
+    rows = [("split", "frames", "shards", "to build")]
+    for split in prepared.splits:
+        planned = [s for s in prepared.shards if s.split == split]
+        rows.append((split, str(sum(len(s.frames) for s in planned)), str(len(planned)),
+                     str(sum(s.split == split for s in prepared.todo))))
+    lines = [f"dry run, nothing written: {_plan_line(prepared)}", *_table(rows)]
+    if prepared.rigs:  # an import of stitched panoramas has none
+        lines.append(f"{prepared.rigs} distinct camera rigs (one lookup table each)")
+    if estimate.frames:
+        workers = f"{estimate.workers} worker" + ("s" if estimate.workers > 1 else "")
+        size = f"{format_bytes(estimate.output_bytes)} ± {format_bytes(estimate.output_error)}"
+        lines.append(f"estimate from {estimate.sampled} frames built in memory (± one standard error): "
+                     f"{size} of shards to write, "
+                     f"{_duration(estimate.seconds)} ± {_duration(estimate.seconds_error)} with {workers}")
+    lines.append(f"{prepared.out_dir}: {format_bytes(free_bytes(prepared.out_dir))} free")
+    return "\n".join(lines)
+
+
 def format_summary(prepared: PreparedBuild, summary: BuildSummary) -> str:
     """The end-of-build table: frames, scenes and skipped frames per split, then wall time and speed."""
     rows = [("split", "frames", "scenes", "skipped", "shards")]
     rows += [(name, str(s.frames), str(s.scenes), str(s.skipped), str(s.shards)) for name, s in summary.splits.items()]
-    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    lines = ["  ".join(cell.rjust(w) if i else cell.ljust(w) for i, (cell, w) in enumerate(zip(row, widths)))
-             for row in rows]
+    lines = _table(rows)
     lines.append(f"built {summary.built_frames} frames ({summary.skipped_frames} skipped) in "
                  f"{summary.built_shards} shards, kept {summary.kept_shards}; "
                  f"{summary.wall_s:.1f} s, {summary.frames_per_s:.1f} frames/s")

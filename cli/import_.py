@@ -8,7 +8,8 @@ from pathlib import Path
 import click
 
 from cli.errors import OneLineGroup, user_error
-from cli.build import build_from_flags
+from cli.build import build_from_flags, plan_options
+from cli.version import version_option
 from stitcher.build import Part
 from stitcher.camera_subset import CameraSubset
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
@@ -21,6 +22,7 @@ RELEASE_GEOMETRY, RELEASE_CODEC, RELEASE_QUALITY = "paper", "jpeg", 95
 
 
 @click.group(cls=OneLineGroup)
+@version_option
 def main() -> None:
     """Import what the OneBEV authors released: NuScenes-360 / DeepAccident-360 folders and trained weights."""
 
@@ -39,8 +41,9 @@ def main() -> None:
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N frames of each split.")
 @click.option("--skip-bad", is_flag=True,
               help="Skip frames with a truncated panorama or a missing/misshapen label (listed in the manifest).")
+@plan_options
 def dataset(root: Path, out: Path, dataset: str | None, splits: str | None, workers: int | None, shard_size: int,
-            limit: int | None, skip_bad: bool) -> None:
+            limit: int | None, skip_bad: bool, dry_run: bool, no_space_check: bool) -> None:
     """A release folder -> shards, panorama bytes copied unchanged (resumable like onebev-build)."""
     def source(_: Geometry, __: CameraSubset):  # the panoramas are already stitched: no rig, no table
         from stitcher.sources.release import ReleaseSource
@@ -49,7 +52,8 @@ def dataset(root: Path, out: Path, dataset: str | None, splits: str | None, work
 
     build_from_flags(source, (), out=out, splits=splits, workers=workers, shard_size=shard_size,
                      geometry=RELEASE_GEOMETRY, cameras=None, codec=RELEASE_CODEC, quality=RELEASE_QUALITY,
-                     limit=limit, skip_bad=skip_bad, part=Part(), cache_dir=None, manifest_only=False)
+                     limit=limit, skip_bad=skip_bad, part=Part(), cache_dir=None, manifest_only=False,
+                     dry_run=dry_run, no_space_check=no_space_check)
 
 
 # Model preset -> (training preset, dataset, classes) of the authors' two trained networks.

@@ -5,12 +5,14 @@ was killed. The temporary name carries the host, the process and the thread, so 
 machines sharing one folder (``--part`` jobs) or threads of one process never share a temporary
 file; two writers of the same file race only on the final ``os.replace``, which is atomic, so the
 file is one writer's whole content. Leftovers of killed writers are found by
-:func:`stale_temporaries`, which follows the same naming.
+:func:`stale_temporaries`, which follows the same naming. A write the file system refuses (full,
+read-only) is a :class:`WriteError` naming the file and the cause, and leaves no temporary file.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import socket
 import threading
@@ -19,8 +21,32 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
+from stitcher.errors import OneBevError
+
 _MARK = ".tmp-"
 T = TypeVar("T")
+
+
+class WriteError(OneBevError, OSError):
+    """The file system refused a write (full, read-only, ...): ``PATH: cannot write: cause (ENOSPC)``.
+
+    Also an OSError (errno, strerror, filename), so callers that tolerate a failed write still catch it,
+    and it crosses process boundaries as one.
+    """
+
+    def __str__(self) -> str:
+        code = errno.errorcode.get(self.errno) if isinstance(self.errno, int) else None
+        return f"{self.filename}: cannot write: {self.strerror}" + (f" ({code})" if code else "")
+
+
+def write_failure(path: str | os.PathLike, error: OSError) -> WriteError:
+    """``error``, raised while writing ``path``, as the :class:`WriteError` that names ``path``."""
+    # HDF5's messages run over several lines and name the temporary file: the errno says it in brief
+    if isinstance(error.errno, int):
+        cause = os.strerror(error.errno)
+    else:
+        cause = " ".join(str(error).split()) or type(error).__name__
+    return WriteError(error.errno, cause, str(path))
 
 
 def temporary_path(path: str | os.PathLike) -> Path:
@@ -74,14 +100,19 @@ def write_atomic(path: str | os.PathLike, writer: Callable[[Path], Any]) -> None
     """Let ``writer`` fill a temporary file beside ``path`` (parents created), then :func:`commit` it.
 
     ``writer`` receives the temporary path and writes the whole file there. On any error the
-    temporary file is removed and the error propagates; ``path`` is then untouched.
+    temporary file is removed and the error propagates, an OSError as the :class:`WriteError` naming
+    ``path``; ``path`` is then untouched.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     temporary = temporary_path(path)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         writer(temporary)
         commit(temporary, path)
+    except WriteError:
+        raise
+    except OSError as error:
+        raise write_failure(path, error) from None
     finally:
         with contextlib.suppress(OSError):  # gone after the rename, or never created
             temporary.unlink()

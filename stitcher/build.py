@@ -3,15 +3,18 @@
 Stages, all driven by :func:`prepare_build` then :func:`run_build`:
 
 1. Plan before pixels: the source lists every frame of every split; frames are cut into shards of
-   ``shard_size`` (split, index in split, frame ids). The plan and a fingerprint of source, options
-   and frame ids are written to ``OUT/.build/plan.json``; a later run (a resume, or another
-   ``--part``) with a different fingerprint is refused instead of mixing two builds in one OUT.
+   ``shard_size`` (split, index in split, frame ids). A fingerprint of source, options and frame ids
+   is checked against ``OUT/.build/plan.json``: a run (a resume, or another ``--part``) with a
+   different fingerprint is refused instead of mixing two builds in one OUT. Preparing writes
+   nothing; the plan is recorded when the build starts.
 2. Part selection: the global ordinal of a shard is its position in the plan (splits in order);
    part ``I/N`` (0-based I) builds the shards with ``ordinal % N == I``.
 3. Resume check: a shard is complete when its receipt ``OUT/.build/done/<split>-shard-NNNNN.json``
    matches the plan and the shard file has the size the receipt records. Shard files appear only
    by atomic rename, and receipts are written after the rename, so a killed build never leaves
    anything that passes this check half-written.
+   Before the pixel work, :func:`check_free_space` compares the free space of OUT's file system with
+   :func:`estimate_build`, which builds a few frames in memory (``--dry-run`` prints that estimate).
 4. Each distinct rig's lookup table is built or loaded once (so workers never race to build one),
    then workers build whole shards (decode x6 -> stitch -> encode -> label per frame, with a reader
    thread fetching the next frames' files and a writer thread appending the previous frame), report
@@ -25,10 +28,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import multiprocessing
 import os
 import queue
 import time
+import zlib
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
@@ -40,7 +45,7 @@ import cv2
 import numba
 import numpy as np
 
-from stitcher.atomic import stale_temporaries, write_text_atomic
+from stitcher.atomic import stale_temporaries, write_failure, write_text_atomic
 from stitcher.camera import Rig
 from stitcher.camera_subset import CameraSubset
 from stitcher.codec import CODECS, decode_image_bytes, encode_panorama
@@ -49,16 +54,26 @@ from stitcher.geometry import Geometry, PaperGeometry
 from stitcher.inputs import read_bytes
 from stitcher.lut import get_lookup_table
 from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
-from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
+from stitcher.shards import BEV_COMPRESSION, ShardWriter, make_manifest, shard_relpath, write_manifest
 from stitcher.sources.base import DataSource, FrameRef
 
 STATE_DIR = ".build"
 PLAN_FILE = "plan.json"
 RECEIPT_DIR = "done"
 _READ_AHEAD = 2  # frames whose files are read while an earlier one is computed
+ESTIMATE_SAMPLES = 4  # frames built in memory for an estimate
+# Shard bytes beyond the encoded panoramas and compressed labels, measured on shards of 1 to 256 frames
+# (h5py 3.16, HDF5 2.0): about 15 KB a shard (superblock, object headers, chunk indices) and at most
+# 400 B a frame (heap and index entries, frame id, scene, timestamp).
+SHARD_OVERHEAD_BYTES = 16_000
+FRAME_OVERHEAD_BYTES = 400
+# Standard errors below the estimate that still exceed the free space: then the build clearly does not fit.
+SPACE_CHECK_ERRORS = 3
 
 Progress = Callable[[int, int], None]
 """Progress callback: (frames built, frames skipped) since the previous call."""
+Warn = Callable[[str], None]
+"""Told a one-line warning (the build goes on)."""
 
 
 def available_cores() -> int:
@@ -169,10 +184,34 @@ class PreparedBuild:
     shards: list[ShardPlan]
     todo: list[ShardPlan]
     kept: list[ShardPlan]
+    fingerprint: str
 
     @property
     def todo_frames(self) -> int:
         return sum(len(s.frames) for s in self.todo)
+
+    @property
+    def rigs(self) -> int:
+        """Distinct rigs (so lookup tables) in the whole plan."""
+        return len(_distinct_rigs(_frames(self.shards)))
+
+
+@dataclass(frozen=True)
+class BuildEstimate:
+    """Output size and build time of this part's remaining shards, from ``sampled`` frames built in memory.
+
+    Each figure has its standard error: the spread of the sampled frames over the square root of their
+    number, shrinking to 0 when every frame was sampled. The time assumes the workers scale linearly.
+    """
+
+    frames: int
+    shards: int
+    sampled: int
+    output_bytes: float
+    output_error: float
+    seconds: float
+    seconds_error: float
+    workers: int
 
 
 @dataclass(frozen=True)
@@ -233,15 +272,15 @@ def _source_entry(source: DataSource, splits: Sequence[str], options: BuildOptio
     return {**source.describe(), "splits": list(splits), "limit": options.limit}
 
 
-def _check_plan(out_dir: Path, fingerprint: str, shards: list[ShardPlan]) -> None:
-    """Record the plan in OUT, or refuse if OUT already holds a different one."""
+def _check_plan(out_dir: Path, fingerprint: str, shards: list[ShardPlan], record: bool) -> None:
+    """Refuse if OUT already holds a different plan; with ``record``, write the plan if it has none."""
     path = out_dir / STATE_DIR / PLAN_FILE
     existing = _read_json(path)
     if existing is not None and existing.get("fingerprint") != fingerprint:
         raise DataError(f"{out_dir}: holds a build with other input or options "
                         f"(plan {existing.get('fingerprint', '?')[:12]}, now {fingerprint[:12]}); "
                         "use another --out or delete it")
-    if existing is None:
+    if existing is None and record:
         _write_json(path, {"fingerprint": fingerprint, "shards": [
             {"file": s.relpath, "fingerprint": s.fingerprint, "frames": [f.frame_id for f in s.frames]}
             for s in shards]})
@@ -261,17 +300,23 @@ def _receipt(out_dir: Path, shard: ShardPlan) -> Receipt | None:
 
 
 def _remove_stale_temporaries(out_dir: Path, shard: ShardPlan) -> None:
-    """Delete leftovers of a killed writer of this shard (never another part's live shard)."""
+    """Delete leftovers of a killed writer of this shard (never another part's live shard).
+
+    Raises WriteError naming the shard when its folder refuses the deletion (read-only).
+    """
     final = out_dir / shard.relpath
-    for path in stale_temporaries(final):
-        path.unlink(missing_ok=True)
-    if final.exists():  # renamed into place but its receipt never written: rebuild it
-        final.unlink()
+    try:
+        for path in stale_temporaries(final):
+            path.unlink(missing_ok=True)
+        if final.exists():  # renamed into place but its receipt never written: rebuild it
+            final.unlink()
+    except OSError as error:
+        raise write_failure(final, error) from None
 
 
 def prepare_build(source: DataSource, out_dir: str | os.PathLike, *, options: BuildOptions,
                   splits: Sequence[str] | None = None) -> PreparedBuild:
-    """Plan every shard, check OUT against the plan and find this part's incomplete shards.
+    """Plan every shard, check OUT against the plan and find this part's incomplete shards (writes nothing).
 
     Raises OneBevError for bad splits/options, an empty plan, or an OUT built with other options.
     """
@@ -283,11 +328,12 @@ def prepare_build(source: DataSource, out_dir: str | os.PathLike, *, options: Bu
     base = _digest([source.dataset, list(source.classes), _source_entry(source, chosen, options),
                     options.content()])
     shards = plan_shards(frames, options.shard_size, base)
-    _check_plan(out, _digest([s.fingerprint for s in shards]), shards)
+    fingerprint = _digest([s.fingerprint for s in shards])
+    _check_plan(out, fingerprint, shards, record=False)
     mine = [s for s in shards if options.part.selects(s.ordinal)]
     kept = [s for s in mine if _receipt(out, s) is not None]
     todo = [s for s in mine if s not in kept]
-    return PreparedBuild(source, out, options, chosen, shards, todo, kept)
+    return PreparedBuild(source, out, options, chosen, shards, todo, kept, fingerprint)
 
 
 # ---- worker side ---------------------------------------------------------------------------------
@@ -335,8 +381,9 @@ class _Worker:
         else:
             images = [None if image is None else decode_image_bytes(image, path)
                       for image, path in zip(data, frame.image_paths)]
+            # a cache that cannot be written was reported by table(), which ran first for every rig
             table = get_lookup_table(frame.rig, self.options.geometry, cache_dir=self.options.cache_dir,
-                                     cameras=self.options.cameras)
+                                     cameras=self.options.cameras, on_cache_error=lambda error: None)
             if self._panorama is None or self._panorama.shape[:2] != table.pano_size:
                 self._panorama = np.empty((*table.pano_size, 3), dtype=np.uint8)
             pano = encode_panorama(table.stitch(images, out=self._panorama), self.options.codec,
@@ -388,9 +435,13 @@ class _Worker:
         if self.report is not None:
             self.report(built, skipped)
 
-    def table(self, rig: Rig) -> None:
-        """Build (or load) a rig's lookup table so that later shards only read the disk cache."""
-        get_lookup_table(rig, self.options.geometry, cache_dir=self.options.cache_dir, cameras=self.options.cameras)
+    def table(self, rig: Rig) -> str | None:
+        """Build (or load) a rig's lookup table so that later shards only read the disk cache; returns why
+        the cache could not be written (each process then builds the table once, in memory), or None."""
+        problems: list[DataError] = []
+        get_lookup_table(rig, self.options.geometry, cache_dir=self.options.cache_dir, cameras=self.options.cameras,
+                         on_cache_error=problems.append)
+        return str(problems[0]) if problems else None
 
 
 _WORKER: _Worker | None = None
@@ -410,22 +461,26 @@ def _run_shard(shard: ShardPlan) -> Receipt:
     return _WORKER.shard(shard)
 
 
-def _run_table(rig: Rig) -> None:
-    _WORKER.table(rig)
+def _run_table(rig: Rig) -> str | None:
+    return _WORKER.table(rig)
 
 
 # ---- parent side ---------------------------------------------------------------------------------
 
-def _distinct_rigs(shards: Iterable[ShardPlan]) -> list[Rig]:
+def _frames(shards: Iterable[ShardPlan]) -> list[FrameRef]:
+    return [frame for shard in shards for frame in shard.frames]
+
+
+def _distinct_rigs(frames: Iterable[FrameRef]) -> list[Rig]:
     rigs = {}
-    for shard in shards:
-        for frame in shard.frames:
-            if frame.rig is not None:
-                rigs.setdefault(frame.rig.fingerprint(), frame.rig)
+    for frame in frames:
+        if frame.rig is not None:
+            rigs.setdefault(frame.rig.fingerprint(), frame.rig)
     return list(rigs.values())
 
 
-def _run_pool(state: _Worker, todo: list[ShardPlan], workers: int, progress: Progress | None) -> list[Receipt]:
+def _run_pool(state: _Worker, todo: list[ShardPlan], workers: int, progress: Progress | None,
+              warn: Warn | None) -> list[Receipt]:
     """Tables first (one worker per distinct rig), then shards; the first error aborts the rest."""
     context = multiprocessing.get_context("forkserver")
     # The fork server imports the heavy modules once; each worker then starts as a cheap fork.
@@ -443,8 +498,8 @@ def _run_pool(state: _Worker, todo: list[ShardPlan], workers: int, progress: Pro
 
     with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
                              initargs=(state, events, abort)) as pool:
-        for future in [pool.submit(_run_table, rig) for rig in _distinct_rigs(todo)]:
-            future.result()
+        tables = [pool.submit(_run_table, rig) for rig in _distinct_rigs(_frames(todo))]
+        _warn_cache([future.result() for future in tables], warn)
         pending: set[Future] = {pool.submit(_run_shard, shard) for shard in todo}
         receipts: list[Receipt] = []
         failure: BaseException | None = None
@@ -468,23 +523,33 @@ def _run_pool(state: _Worker, todo: list[ShardPlan], workers: int, progress: Pro
     return receipts
 
 
-def run_build(prepared: PreparedBuild, *, progress: Progress | None = None) -> BuildSummary:
+def _warn_cache(problems: list[str | None], warn: Warn | None) -> None:
+    """Pass the first table-cache problem of a build to ``warn``, once."""
+    found = [problem for problem in problems if problem]
+    if found and warn is not None:
+        warn(f"{found[0]}; lookup tables are built in memory by every worker instead")
+
+
+def run_build(prepared: PreparedBuild, *, progress: Progress | None = None,
+              warn: Warn | None = None) -> BuildSummary:
     """Build this part's incomplete shards, then write the manifest if every shard is complete.
 
-    Raises the first bad frame's DataError unless ``skip_bad``; shards completed before it stay.
+    Raises the first bad frame's DataError unless ``skip_bad``; shards completed before it stay. A
+    write the file system refuses is a WriteError naming the file; nothing it left passes for complete.
+    ``warn`` is told, once, when the lookup-table cache cannot be written (the build goes on without it).
     """
     start = time.perf_counter()
     options, out = prepared.options, prepared.out_dir
+    _check_plan(out, prepared.fingerprint, prepared.shards, record=True)
     for shard in prepared.todo:
         _remove_stale_temporaries(out, shard)
     state = _Worker(prepared.source, out, options)
     workers = min(options.workers, len(prepared.todo))
     if workers > 1:
-        built = _run_pool(state, prepared.todo, workers, progress)
+        built = _run_pool(state, prepared.todo, workers, progress, warn)
     else:  # in-process: no start-up cost, and the tables stay in this process's memory cache
         state.report = progress
-        for rig in _distinct_rigs(prepared.todo):
-            state.table(rig)
+        _warn_cache([state.table(rig) for rig in _distinct_rigs(_frames(prepared.todo))], warn)
         built = [state.shard(shard) for shard in prepared.todo]
     receipts = {s.ordinal: _receipt(out, s) for s in prepared.shards}
     missing = sum(r is None for r in receipts.values())
@@ -495,7 +560,7 @@ def run_build(prepared: PreparedBuild, *, progress: Progress | None = None) -> B
         skipped_frames=sum(len(r.skipped) for r in built),
         built_shards=len(prepared.todo), kept_shards=len(prepared.kept), missing_shards=missing,
         manifest_written=missing == 0, wall_s=time.perf_counter() - start,
-        rigs=len(_distinct_rigs(prepared.shards)), notes=tuple(prepared.source.notes()),
+        rigs=prepared.rigs, notes=tuple(prepared.source.notes()),
     )
 
 
@@ -540,5 +605,112 @@ def _manifest(prepared: PreparedBuild, receipts: dict[int, Receipt]) -> dict[str
         splits=splits,
         skipped=[item for s in prepared.shards for item in receipts[s.ordinal].skipped],
         source={**_source_entry(source, prepared.splits, options), "shard_size": options.shard_size,
-                "rigs": len(_distinct_rigs(prepared.shards))},
+                "rigs": prepared.rigs},
     )
+
+
+# ---- size, time and space, before the pixel work -----------------------------------------------------
+
+def format_bytes(count: float) -> str:
+    """``count`` bytes in the largest decimal unit below it, e.g. ``41.2 GB``."""
+    for unit in ("B", "kB", "MB", "GB"):
+        if abs(count) < 1000:
+            return f"{count:.0f} {unit}" if unit == "B" else f"{count:.1f} {unit}"
+        count /= 1000
+    return f"{count:.1f} TB"
+
+
+def free_bytes(path: Path) -> int:
+    """Bytes an unprivileged writer may still use on the file system that holds ``path`` (or would)."""
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    stats = os.statvfs(existing)
+    return stats.f_bavail * stats.f_frsize
+
+
+def _mean_and_error(values: list[float], population: int) -> tuple[float, float]:
+    """Mean of a sample of ``population`` values and its standard error (with the finite-population
+    correction, so 0 when every value was sampled; the mean itself when one value stands for several)."""
+    mean = sum(values) / len(values)
+    if len(values) >= population:
+        return mean, 0.0
+    if len(values) == 1:
+        return mean, mean
+    spread = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    return mean, spread / math.sqrt(len(values)) * math.sqrt((population - len(values)) / (population - 1))
+
+
+def estimate_build(prepared: PreparedBuild, samples: int = ESTIMATE_SAMPLES,
+                   warn: Warn | None = None) -> BuildEstimate:
+    """Build ``samples`` frames spread over this part's remaining shards in memory and scale them up.
+
+    A frame's time is that of the slower of its two overlapping stages in a build: reading its files
+    (the first read, as the build meets them) and computing it, timed the second time (the first
+    indexes a map, warms the decoders: once-per-worker costs a long build spreads over its frames).
+    The sampled frames' lookup tables are loaded or built, and cached as a build caches them (``warn``
+    is told when the cache cannot be written); their time is added per table. Nothing is written to
+    OUT. Bad frames are left out of the sample; DataError if every sampled frame is bad.
+    """
+    frames = _frames(prepared.todo)
+    workers = max(1, min(prepared.options.workers, len(prepared.todo)))
+    if not frames:
+        return BuildEstimate(0, 0, 0, 0.0, 0.0, 0.0, 0.0, workers)
+    count = min(samples, len(frames))
+    picks = [frames[round(k * (len(frames) - 1) / max(count - 1, 1))] for k in range(count)]
+    state = _Worker(prepared.source, prepared.out_dir, prepared.options)
+    start = time.perf_counter()
+    rigs = _distinct_rigs(picks)
+    _warn_cache([state.table(rig) for rig in rigs], warn)
+    table_s = (time.perf_counter() - start) / len(rigs) if rigs else 0.0
+    sizes: list[float] = []
+    seconds: list[float] = []
+    failure: DataError | None = None
+    for frame in picks:
+        try:
+            start = time.perf_counter()
+            data = state.read(frame)
+            read_s = time.perf_counter() - start
+            state.frame(frame, data)
+            start = time.perf_counter()
+            pano, bev = state.frame(frame, data)
+        except DataError as error:
+            failure = failure or error
+            continue
+        seconds.append(max(read_s, time.perf_counter() - start))
+        sizes.append(len(pano) + len(zlib.compress(bev.tobytes(), BEV_COMPRESSION[1])) + FRAME_OVERHEAD_BYTES)
+    if not sizes:
+        raise failure
+    size, size_error = _mean_and_error(sizes, len(frames))
+    frame_s, frame_s_error = _mean_and_error(seconds, len(frames))
+    tables = len(_distinct_rigs(frames))
+    return BuildEstimate(
+        frames=len(frames), shards=len(prepared.todo), sampled=len(sizes),
+        output_bytes=len(frames) * size + len(prepared.todo) * SHARD_OVERHEAD_BYTES,
+        output_error=len(frames) * size_error,
+        seconds=(math.ceil(tables / workers) * table_s + len(frames) * frame_s / workers),
+        seconds_error=len(frames) * frame_s_error / workers, workers=workers)
+
+
+def _worst_case_bytes(prepared: PreparedBuild) -> int:
+    """An upper bound of the remaining shards' size: every panorama and label stored uncompressed (+10 %)."""
+    label = len(prepared.source.classes) * prepared.source.bev_grid.size[0] * prepared.source.bev_grid.size[1]
+    frame = int(1.1 * (PANO_HEIGHT * PANO_WIDTH * 3 + label)) + FRAME_OVERHEAD_BYTES
+    return prepared.todo_frames * frame + len(prepared.todo) * SHARD_OVERHEAD_BYTES
+
+
+def check_free_space(prepared: PreparedBuild, warn: Warn | None = None) -> None:
+    """Refuse, before anything is written, a build that clearly does not fit on OUT's file system.
+
+    When even uncompressed frames would fit, nothing is measured; otherwise :func:`estimate_build`
+    runs (``warn`` as there). Raises OneBevError (naming OUT, needed and free bytes) when the estimate
+    less ``SPACE_CHECK_ERRORS`` standard errors exceeds the free space.
+    """
+    free = free_bytes(prepared.out_dir)
+    if _worst_case_bytes(prepared) <= free:
+        return
+    estimate = estimate_build(prepared, warn=warn)
+    if estimate.output_bytes - SPACE_CHECK_ERRORS * estimate.output_error > free:
+        raise OneBevError(f"{prepared.out_dir}: needs about {format_bytes(estimate.output_bytes)} "
+                          f"(± {format_bytes(estimate.output_error)}) for {estimate.frames} frames, its file "
+                          f"system has {format_bytes(free)} free; free space or pass --no-space-check")

@@ -19,7 +19,7 @@ import os
 import threading
 import zipfile
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
@@ -521,12 +521,15 @@ def load_table(path: Path) -> LookupTable | None:
 def get_lookup_table(
     rig: Rig, geometry: Geometry, *, pano_size: tuple[int, int] = (PANO_HEIGHT, PANO_WIDTH),
     cache_dir: str | os.PathLike | None = None, cameras: CameraSubset | None = None,
+    on_cache_error: Callable[[DataError], None] | None = None,
 ) -> LookupTable:
     """The table of ``rig`` for ``geometry`` (with its parameters) and ``cameras`` (default: all), from
     memory, disk or built.
 
     ``cache_dir`` defaults to :func:`default_cache_dir`. A cache file that cannot be read is rebuilt
-    and replaced. Raises CalibrationError for a rig built for another geometry's convention.
+    and replaced. A table that cannot be written to the cache raises the DataError of
+    :func:`save_table`, or, given ``on_cache_error``, is passed to it and the table kept in memory only.
+    Raises CalibrationError for a rig built for another geometry's convention.
     """
     _check(rig, geometry)
     pano_size = (int(pano_size[0]), int(pano_size[1]))
@@ -542,7 +545,12 @@ def get_lookup_table(
     table = load_table(path)
     if table is None:
         table = build_lookup_table(rig, geometry, pano_size=pano_size, cameras=cameras)
-        save_table(table, path)
+        try:
+            save_table(table, path)
+        except DataError as error:
+            if on_cache_error is None:
+                raise
+            on_cache_error(error)
     with _memory_lock:
         _memory[key] = table
         while len(_memory) > MEMORY_CACHE_SIZE:

@@ -6,10 +6,17 @@ uint8 in {0, 1} (one frame per chunk, gzip level 1), ``frame_id`` and ``scene`` 
 ``format_version``. Shards and the manifest are written under a temporary name and renamed into place
 when complete, so a file with its final name is always whole; no timestamps are stored, so the same
 frames give byte-identical shards.
+
+A shard being written keeps disk space reserved ahead of its end (``posix_fallocate``, where the
+platform has it), so that a full disk is met by the reservation, before HDF5 writes, and never by HDF5
+itself: HDF5 cannot close a file after one of its writes failed (h5py 3.16 with HDF5 2.0 then crashes
+the process at exit). The reservation is cut off after the file is closed, at the end its superblock
+records. (Copy-on-write file systems may not honour a preallocation; there the guarantee is weaker.)
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.metadata
 import json
@@ -21,7 +28,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from stitcher.atomic import commit, temporary_path, write_text_atomic
+from stitcher.atomic import commit, temporary_path, write_failure, write_text_atomic
 from stitcher.errors import DataError
 
 MANIFEST_NAME = "manifest.json"
@@ -43,6 +50,13 @@ _PANORAMA_KEYS = ("height", "width", "codec", "quality", "geometry")
 _BEV_KEYS = ("size", "resolution_m", "range_m")
 _SPLIT_KEYS = ("frames", "scenes", "shards")
 _SHARD_KEYS = ("file", "frames", "sha256")
+# Room kept reserved beyond the space a frame needs, for HDF5's metadata and the flush of its chunk
+# cache (1 MiB a dataset by default) when the file is closed.
+RESERVE_BYTES = 4 << 20
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+# Byte offset of the end-of-file address in the superblock, by superblock version (HDF5 file format spec).
+_END_ADDRESS_AT = {0: 40, 1: 44, 2: 28, 3: 28}
+_FALLOCATE = getattr(os, "posix_fallocate", None)  # not on macOS: there shards are written unreserved
 
 
 def shard_relpath(split: str, index: int) -> str:
@@ -97,10 +111,15 @@ class ShardWriter:
         self._names: list[str] = []
         self._scenes: list[str] = []
         self._timestamps: list[int] = []
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = temporary_path(self.path)
-        self._file: h5py.File | None = h5py.File(self._tmp, "w")
+        self._file: h5py.File | None = None
+        self._fd: int | None = None
+        self._reserved = 0
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = h5py.File(self._tmp, "w")
+            self._fd = os.open(self._tmp, os.O_RDWR)
+            self._reserve(0)
             attrs = {"dataset": dataset, "split": split, "classes": json.dumps(list(self.classes)),
                      "format_version": FORMAT_VERSION}
             for key in _ROOT_ATTRS:
@@ -111,9 +130,22 @@ class ShardWriter:
                 "bev", shape=(0, *self.bev_shape), maxshape=(None, *self.bev_shape), dtype=np.uint8,
                 chunks=(1, *self.bev_shape), compression=BEV_COMPRESSION[0], compression_opts=BEV_COMPRESSION[1],
                 track_times=False)
+        except OSError as error:
+            self.abort()
+            raise write_failure(self.path, error) from None
         except BaseException:
             self.abort()
             raise
+
+    def _reserve(self, needed: int) -> None:
+        """Make sure the disk holds ``needed`` bytes past the file's end, plus :data:`RESERVE_BYTES`.
+
+        Raises OSError (ENOSPC) when it does not; HDF5 has then written nothing it cannot finish.
+        """
+        end = self._file.id.get_filesize() + needed + RESERVE_BYTES
+        if end > self._reserved and _FALLOCATE is not None:
+            _FALLOCATE(self._fd, self._reserved, end - self._reserved)
+            self._reserved = end
 
     def __len__(self) -> int:
         return len(self._names)
@@ -144,19 +176,27 @@ class ShardWriter:
         if not np.iinfo(np.int64).min <= int(timestamp) <= np.iinfo(np.int64).max:
             raise ValueError(f"{self.path}: timestamp {timestamp} does not fit int64")
         n = len(self._names)
-        self._pano.resize((n + 1,))
-        self._pano[n] = np.frombuffer(pano, dtype=np.uint8)
-        self._bev.resize((n + 1, *self.bev_shape))
-        self._bev[n] = bev
+        try:
+            self._reserve(len(pano) + bev.nbytes)
+            self._pano.resize((n + 1,))
+            self._pano[n] = np.frombuffer(pano, dtype=np.uint8)
+            self._bev.resize((n + 1, *self.bev_shape))
+            self._bev[n] = bev
+        except OSError as error:
+            raise write_failure(self.path, error) from None
         self._names.append(frame_id)
         self._scenes.append(scene)
         self._timestamps.append(int(timestamp))
 
     def commit(self) -> str:
-        """Finish the shard, rename it into place and return the sha256 hex of the final file."""
+        """Finish the shard, rename it into place and return the sha256 hex of the final file.
+
+        Raises WriteError naming the shard when the file system refuses a write (nothing is renamed).
+        """
         if self._file is None:
             raise ValueError(f"{self.path}: shard writer is already committed or aborted")
         try:
+            self._reserve(sum(len(name) + len(scene) + 64 for name, scene in zip(self._names, self._scenes)))
             self._file.create_dataset("frame_id", data=np.array(self._names, dtype=object), dtype=_STRING,
                                       track_times=False)
             self._file.create_dataset("scene", data=np.array(self._scenes, dtype=object), dtype=_STRING,
@@ -165,7 +205,13 @@ class ShardWriter:
                                       track_times=False)
             self._file.close()
             self._file = None
+            _cut_to_hdf5_end(self._fd)
+            os.close(self._fd)
+            self._fd = None
             digest = commit(self._tmp, self.path, alongside=lambda: file_sha256(self._tmp))
+        except OSError as error:
+            self.abort()
+            raise write_failure(self.path, error) from None
         except BaseException:
             self.abort()
             raise
@@ -179,7 +225,24 @@ class ShardWriter:
                 file.close()
             except Exception:  # the file is being thrown away; an error closing it changes nothing
                 pass
-        self._tmp.unlink(missing_ok=True)
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            os.close(fd)
+        with contextlib.suppress(OSError):  # never created, or the folder cannot be written
+            self._tmp.unlink(missing_ok=True)
+
+
+def _cut_to_hdf5_end(fd: int) -> None:
+    """Truncate the closed HDF5 file open as ``fd`` to the end its superblock records (dropping the
+    reservation), so the file is byte for byte what HDF5 alone writes."""
+    head = os.pread(fd, 64, 0)
+    version = head[8] if head[:8] == _HDF5_SIGNATURE else None
+    if version not in _END_ADDRESS_AT:
+        raise ValueError(f"not an HDF5 file with a superblock of version {sorted(_END_ADDRESS_AT)}")
+    at = _END_ADDRESS_AT[version]
+    end = int.from_bytes(head[at:at + 8], "little")
+    if os.fstat(fd).st_size > end:
+        os.ftruncate(fd, end)
 
 
 class ShardReader:
@@ -251,6 +314,18 @@ class ShardReader:
     @property
     def classes(self) -> tuple[str, ...]:
         return tuple(json.loads(self._opened().attrs["classes"]))
+
+    @property
+    def bev_shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of every frame's label."""
+        return tuple(int(n) for n in self._dataset("bev").shape[1:])
+
+    def scenes(self) -> list[str]:
+        """Every frame's scene, in frame order."""
+        try:
+            return list(self._dataset("scene").asstr()[:])
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise DataError(f"{self.path}: cannot read scene: {exc}") from exc
 
     def _read(self, name: str, index: int) -> Any:
         n = len(self)

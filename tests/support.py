@@ -3,7 +3,9 @@
 Toy shard sets (the real shard format), hand-made nuScenes-360 shard sets, random selective-scan inputs,
 an independent box rasteriser for nuScenes objects, the one-line CLI failure check, the bounds within
 which our stitch reproduces the authors' panorama of the genuine frame (scene-0061), and a lookup table's
-stitch written plainly (:func:`reference_stitch`) that the library's kernels must equal bit for bit.
+stitch written plainly (:func:`reference_stitch`) that the library's kernels must equal bit for bit; a
+small real build of synthetic nuScenes data, the damage a bad disk or copy does to shard files, and small
+tmpfs file systems to fill up or make read-only.
 
 Reference bounds, measured (OpenCV 4.11, paper geometry): lossless (in memory or ``--codec png``) 53.0 dB
 PSNR with 738 of 5,760,000 pixels off by more than 5 grey levels in some channel; the default JPEG q95 path
@@ -12,22 +14,32 @@ PSNR with 738 of 5,760,000 pixels off by more than 5 grey levels in some channel
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
+import os
+import subprocess
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
+import pytest
 import shapely
 import torch
 from nuscenes.utils.data_classes import Box
 from pyquaternion import Quaternion
 
+from stitcher.build import BuildOptions, prepare_build, run_build
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.lut import LookupTable
 from stitcher.panorama import column_azimuth
 from stitcher.procedural_shards import write_procedural_shards
 from stitcher.remap import SUBPIXEL, WEIGHT_ONE
 from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
+from stitcher.sources.nuscenes import NuScenesSource
+from stitcher.synth import make_nuscenes
 
 
 def assert_fails_naming(result, culprit: str, out: Path | None = None) -> None:
@@ -273,3 +285,88 @@ def _border_values(table: LookupTable, images: list[np.ndarray]) -> np.ndarray:
     safe = np.where(weight_sums > 0, weight_sums, 1.0)
     rounded = np.where(weight_sums[:, None] > 0, np.floor(totals / safe[:, None] + 0.5), 0.0)
     return np.clip(rounded, 0, 255).astype(np.uint8)
+
+
+# Real builds and real damage, for the checks of shard sets (onebev-verify).
+
+
+def build_synthetic_nuscenes(workdir: Path, *, scenes: int = 2, frames_per_scene: int = 3,
+                             shard_size: int = 2) -> Path:
+    """A synthetic nuScenes root (``workdir/root``) built by the real pipeline into ``workdir/out``
+    (paper geometry, JPEG, one worker); returns the output folder."""
+    root, out = workdir / "root", workdir / "out"
+    make_nuscenes(root, version="v1.0-mini", scenes=scenes, frames_per_scene=frames_per_scene, image_size=(400, 225))
+    prepared = prepare_build(NuScenesSource(root, "v1.0-mini"), out,
+                             options=BuildOptions(shard_size=shard_size, workers=1))
+    assert run_build(prepared).manifest_written
+    return out
+
+
+def stored_panorama(path: Path, frame: int) -> tuple[int, int]:
+    """(byte offset, length) of frame ``frame``'s encoded panorama inside the shard file ``path``."""
+    with h5py.File(path, "r") as shard:
+        pano = shard["pano"][frame].tobytes()
+    raw = path.read_bytes()
+    middle = len(pano) // 2  # JPEG headers repeat from frame to frame; the entropy-coded middle does not
+    at = raw.find(pano[middle:middle + 4096]) - middle
+    assert at >= 0 and raw[at:at + len(pano)] == pano, f"{path}: frame {frame}'s panorama is not stored in one piece"
+    return at, len(pano)
+
+
+def flip_panorama_bytes(path: Path, frame: int, start: int = 0, count: int = 64) -> None:
+    """Invert ``count`` bytes of a frame's stored panorama from its byte ``start`` on, in place in the file."""
+    offset, length = stored_panorama(path, frame)
+    assert start + count <= length
+    with open(path, "r+b") as handle:
+        handle.seek(offset + start)
+        damaged = bytes(b ^ 0xFF for b in handle.read(count))
+        handle.seek(offset + start)
+        handle.write(damaged)
+
+
+def truncate_file(path: Path, fraction: float = 0.5) -> None:
+    """Cut ``path`` to ``fraction`` of its size, as an interrupted copy leaves it."""
+    os.truncate(path, int(path.stat().st_size * fraction))
+
+
+def set_label_value(path: Path, frame: int, value: int, cls: int = 0) -> None:
+    """Write ``value`` into one cell of class ``cls`` of frame ``frame``'s label, in place in the shard."""
+    with h5py.File(path, "r+") as shard:
+        labels = shard["bev"][frame]
+        labels[cls, 0, 0] = value
+        shard["bev"][frame] = labels
+
+
+def edit_manifest(out: Path, change: Callable[[dict], None]) -> None:
+    """Apply ``change(manifest)`` to ``out/manifest.json`` and write it back (the shards stay as they are)."""
+    path = out / "manifest.json"
+    manifest = json.loads(path.read_text())
+    change(manifest)
+    path.write_text(json.dumps(manifest))
+
+
+# Small real file systems (a tmpfs, where this machine lets the tests mount one), to fill up or make read-only.
+
+
+@contextlib.contextmanager
+def small_file_system(path: Path, size: int) -> Iterator[Path]:
+    """A tmpfs of ``size`` bytes mounted at ``path`` for the block; skips the test where mounting is not allowed."""
+    path.mkdir(parents=True, exist_ok=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({mounted.stderr.strip() or 'mount failed'})")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "--lazy", str(path)], check=True)
+
+
+def remount(path: Path, options: str) -> None:
+    """Change a mounted :func:`small_file_system`: ``size=64m`` frees space, ``ro`` makes it read-only."""
+    subprocess.run(["mount", "-o", f"remount,{options}", str(path)], check=True, capture_output=True)
+
+
+def temporaries(out: Path) -> list[Path]:
+    """Leftovers of unfinished atomic writes (stitcher.atomic's naming) anywhere under ``out``."""
+    return [p for p in out.rglob(".*.tmp-*") if p.is_file()]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -38,7 +39,8 @@ from stitcher.shards import file_sha256, read_manifest
 from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.sources.nuscenes_map import patch_devkit_multilinestring, rasterizer_for
 from stitcher.synth import make_nuscenes
-from tests.support import assert_fails_naming, assert_reproduces_reference, independent_mask, levelled
+from tests.support import (assert_fails_naming, assert_reproduces_reference, independent_mask, levelled, remount,
+                           small_file_system, temporaries)
 
 SCENES = 3  # make_nuscenes: scene-0061, scene-0553 (mini_train), scene-0103 (mini_val), two locations
 FRAMES_PER_SCENE = 3
@@ -492,3 +494,88 @@ def test_label_failure_names_frame_layer_and_record_and_skip_bad_skips_it(broken
     skipped = read_manifest(out)["skipped"]
     assert skipped and [s["frame_id"] for s in skipped] == tokens[:len(skipped)]
     assert all(culprit in s["reason"] for s in skipped)
+
+
+# ---- the plan before the build, a full disk, a read-only folder --------------------------------------------
+
+
+UNITS = {"B": 1, "kB": 1e3, "MB": 1e6, "GB": 1e9}  # stitcher.build.format_bytes
+
+
+def shard_bytes(out: Path) -> int:
+    return sum(path.stat().st_size for path in shard_files(out))
+
+
+def test_dry_run_prints_the_plan_and_an_estimate_and_writes_nothing(synth_root, reference_build, tmp_path) -> None:
+    out = tmp_path / "out"
+    result = build(*common(synth_root, out, "--dry-run"))
+    assert result.exit_code == 0, result.output
+    assert not out.exists()
+    rows = {line.split()[0]: line.split()[1:] for line in result.output.splitlines() if line.startswith("mini_")}
+    assert rows == {"mini_train": ["6", "3", "3"], "mini_val": ["3", "2", "2"]}  # frames, shards, to build
+    assert "2 distinct camera rigs" in result.output
+    line = next(line for line in result.output.splitlines() if line.startswith("estimate from 4 frames"))
+    size, error = (float(value) * UNITS[unit] for value, unit in
+                   re.findall(r"([\d.]+) (B|kB|MB|GB)", line.split(": ", 1)[1])[:2])
+    assert abs(size - shard_bytes(reference_build)) <= 3 * error + 0.05 * shard_bytes(reference_build)
+    assert f"{out}: " in result.output.splitlines()[-1] and "free" in result.output.splitlines()[-1]
+
+
+def test_a_build_that_clearly_does_not_fit_stops_before_writing(synth_root, tmp_path) -> None:
+    with small_file_system(tmp_path / "fs", 3 << 20) as fs:
+        out = fs / "out"
+        result = build(*common(synth_root, out))
+        assert_fails_naming(result, f"{out}: needs about ", out)
+        assert re.search(r"for 9 frames, its file system has 3\.\d MB free; free space or pass --no-space-check",
+                         result.output)
+        assert list(fs.iterdir()) == []
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_full_disk_fails_in_one_line_and_the_same_command_resumes_to_the_same_shards(
+        synth_root, reference_build, tmp_path, workers) -> None:
+    with small_file_system(tmp_path / "fs", 8 << 20) as fs:  # room for a shard or two of the nine frames' five
+        out = fs / "out"
+        command = common(synth_root, out, "--no-space-check", workers=workers)  # past the check, into the disk
+        full = build(*command)
+        assert_fails_naming(full, "cannot write: No space left on device (ENOSPC)", out)
+        assert str(out) in full.output and "Traceback" not in full.output
+        assert temporaries(fs) == []
+        reference = {shard["file"]: shard["sha256"] for split in read_manifest(reference_build)["splits"].values()
+                     for shard in split["shards"]}
+        kept = {path.relative_to(out).as_posix(): file_sha256(path) for path in shard_files(out)}
+        assert len(kept) < len(reference) and all(reference[name] == sha for name, sha in kept.items())
+        assert kept or workers > 1  # one worker: the first shard fits (two may both fail at their start)
+        remount(fs, "size=64m")  # space freed
+        resumed = build(*command)
+        assert resumed.exit_code == 0, resumed.output
+        assert read_manifest(out)["splits"] == read_manifest(reference_build)["splits"]  # the same sha256s
+
+
+def test_a_read_only_output_folder_fails_in_one_line(synth_root, tmp_path) -> None:
+    with small_file_system(tmp_path / "fs", 8 << 20) as fs:
+        out = fs / "out"
+        remount(fs, "ro")
+        result = build(*common(synth_root, out))
+        assert_fails_naming(result, f"{out}/.build/plan.json: cannot write: Read-only file system (EROFS)")
+        remount(fs, "rw")
+        assert build(*common(synth_root, out, "--limit", "1")).exit_code == 0
+        (out / ".build/done/mini_val-shard-00000.json").unlink()  # as if killed between rename and receipt
+        remount(fs, "ro")
+        again = build(*common(synth_root, out, "--limit", "1"))  # the unreceipted shard cannot be removed
+        assert_fails_naming(again, f"{out}/mini_val/shard-00000.h5: cannot write: Read-only file system (EROFS)")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_unwritable_table_cache_warns_once_and_the_build_goes_on(synth_root, tmp_path, workers) -> None:
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where the cache folder should be")
+    out = tmp_path / "out"
+    # a geometry no other test builds: its tables are in no cache, memory or disk, so they are built here
+    options = ("--geometry", "calibrated", "--sphere-radius", "33", "--limit", "1", "--cache-dir", str(blocker / "t"))
+    result = build(*common(synth_root, out, *options, workers=workers))
+    assert result.exit_code == 0, result.output
+    warnings = [line for line in result.output.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and str(blocker / "t") in warnings[0]
+    assert "cannot write the lookup table cache" in warnings[0]
+    assert read_manifest(out)["splits"]["mini_val"]["frames"] == 1 and blocker.read_text().startswith("a file")

@@ -20,7 +20,7 @@ from cli.train import main as train_main
 from stitcher.shards import ShardReader, manifest_shards, read_manifest
 from stitcher.sources.release import LAYOUTS
 from stitcher.synth.release import make_release, write_release_labels
-from tests.support import assert_fails_naming
+from tests.support import assert_fails_naming, remount, small_file_system, temporaries
 
 FRAMES = {"train": 3, "val": 2}
 
@@ -211,3 +211,39 @@ def test_training_and_evaluation_run_on_an_imported_release(tmp_path):
                                             "--split", "val", "--device", "cpu"], catch_exceptions=False)
     assert scored.exit_code == 0, scored.output
     assert "2 frames" in scored.output and "divider" in scored.output
+
+
+def test_dry_run_of_an_import_writes_nothing(release, tmp_path):
+    _, root, _ = release
+    out = tmp_path / "out"
+    result = run(root, out, "--dry-run")
+    assert result.exit_code == 0, result.output
+    assert not out.exists()
+    rows = {line.split()[0]: line.split()[1:] for line in result.output.splitlines() if line.split()[:1] in
+            (["train"], ["val"])}
+    assert rows == {"train": ["3", "2", "2"], "val": ["2", "1", "1"]}
+    assert "rigs" not in result.output and "estimate from 4 frames built in memory" in result.output
+
+
+def test_an_import_that_clearly_does_not_fit_stops_before_writing(release, tmp_path):
+    _, root, _ = release
+    with small_file_system(tmp_path / "fs", 2 << 20) as fs:
+        out = fs / "out"
+        result = run(root, out)
+        assert_fails_naming(result, f"{out}: needs about ", out)
+        assert "for 5 frames" in result.output and "--no-space-check" in result.output
+        assert list(fs.iterdir()) == []
+
+
+def test_an_import_into_a_full_disk_resumes_to_the_same_shards(release, tmp_path):
+    _, root, _ = release
+    complete = tmp_path / "complete"
+    assert run(root, complete).exit_code == 0
+    with small_file_system(tmp_path / "fs", 7 << 20) as fs:  # frames of 1.2 MB: the first shard, not all three
+        out = fs / "out"
+        full = run(root, out, "--no-space-check")
+        assert_fails_naming(full, "cannot write: No space left on device (ENOSPC)", out)
+        assert temporaries(fs) == [] and (out / "train/shard-00000.h5").is_file()
+        remount(fs, "size=64m")
+        assert run(root, out, "--no-space-check").exit_code == 0
+        assert read_manifest(out)["splits"] == read_manifest(complete)["splits"]

@@ -1,17 +1,24 @@
-"""The atomic writer: whole files only, no leftovers, one naming, safe when two processes race."""
+"""The atomic writer: whole files only, no leftovers, one naming, safe when two processes race, and a full or
+read-only file system met in one line (WriteError)."""
 
 from __future__ import annotations
 
+import errno
 import json
 import multiprocessing
 import os
+import pickle
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from stitcher.atomic import commit, stale_temporaries, temporary_path, write_atomic, write_bytes_atomic
+from stitcher.atomic import (WriteError, commit, stale_temporaries, temporary_path, write_atomic, write_bytes_atomic,
+                             write_failure)
 from stitcher.shards import MANIFEST_NAME, make_manifest, read_manifest, write_manifest
+from tests.support import remount, small_file_system, temporaries
 
 
 def test_temporary_name_carries_host_and_pid_beside_the_target(tmp_path) -> None:
@@ -110,3 +117,65 @@ def test_two_processes_writing_the_manifest_at_once(tmp_path) -> None:
     assert json.loads((tmp_path / MANIFEST_NAME).read_text()) == expected
     assert stale_temporaries(tmp_path / MANIFEST_NAME) == []
     assert reads > 0
+
+
+# ---- a full disk and a read-only folder, on a real (tmpfs) file system ------------------------------------
+
+
+def test_a_full_disk_is_a_write_error_naming_the_file_and_the_old_file_stays(tmp_path) -> None:
+    with small_file_system(tmp_path / "fs", 256 << 10) as fs:
+        target = fs / "a" / "file.bin"
+        write_bytes_atomic(target, b"old")
+        with pytest.raises(WriteError) as raised:
+            write_bytes_atomic(target, bytes(1 << 20))
+        assert str(raised.value) == f"{target}: cannot write: No space left on device (ENOSPC)"
+        assert raised.value.errno == errno.ENOSPC and isinstance(raised.value, OSError)
+        assert target.read_bytes() == b"old" and temporaries(fs) == []
+
+
+def test_a_read_only_folder_is_a_write_error_naming_the_file(tmp_path) -> None:
+    with small_file_system(tmp_path / "fs", 256 << 10) as fs:
+        remount(fs, "ro")
+        with pytest.raises(WriteError, match=r"fs/out/manifest.json: cannot write: Read-only file system \(EROFS\)"):
+            write_manifest(fs / "out", _manifest(frames=1))
+
+
+def test_a_write_error_crosses_processes_whole() -> None:
+    error = write_failure("/data/out/train/shard-00003.h5", OSError(errno.ENOSPC, "No space left on device"))
+    again = pickle.loads(pickle.dumps(error))
+    assert type(again) is WriteError and str(again) == str(error) and again.errno == errno.ENOSPC
+
+
+# The shard writer in a process of its own: HDF5 must never have failed a write, or closing crashes the process.
+_FILL_A_SHARD = """
+import sys
+import numpy as np
+from stitcher.atomic import WriteError
+from stitcher.shards import ShardWriter
+rng = np.random.default_rng(0)
+try:
+    with ShardWriter(sys.argv[1], dataset="nuscenes-360", split="train", classes=["a", "b"]) as writer:
+        for index in range(int(sys.argv[2])):
+            writer.append(pano=rng.bytes(700_000), bev=np.zeros((2, 200, 200), np.uint8), frame_id=f"f{index}",
+                          scene="s", timestamp=index)
+        writer.commit()
+except WriteError as error:
+    print(error)
+"""
+
+
+@pytest.mark.parametrize("frames, filler, fits", [(1, 4 << 20, False), (12, 0, False), (3, 0, True)],
+                         ids=["at-the-first-frame", "mid-shard", "fits"])
+def test_the_shard_writer_meets_a_full_disk_cleanly(tmp_path, frames, filler, fits) -> None:
+    with small_file_system(tmp_path / "fs", 7 << 20) as fs:  # frames of 0.7 MB and a 4 MB reservation
+        (fs / "filler").write_bytes(bytes(filler))
+        shard = fs / "train" / "shard-00000.h5"
+        done = subprocess.run([sys.executable, "-c", _FILL_A_SHARD, str(shard), str(frames)], capture_output=True,
+                              text=True, cwd=Path(__file__).resolve().parents[2])
+        assert done.returncode == 0, done.stderr  # no crash at exit
+        if fits:
+            assert done.stdout == "" and shard.is_file()
+        else:
+            assert done.stdout.strip() == f"{shard}: cannot write: No space left on device (ENOSPC)"
+            assert not shard.exists()
+        assert temporaries(fs) == []
