@@ -8,7 +8,7 @@ BENCH_ARGS ?=
 # Threads per process for the demo and benches (the machine has 2 cores).
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup test test-blas demo bench clean
+.PHONY: setup test test-blas demo bench bench-learning clean
 
 setup: $(STAMP)
 
@@ -35,11 +35,16 @@ test-blas: setup
 demo: setup
 	bash demo.sh $(DEMO)
 
-# Every benchmark prints a table; `make bench BENCH_ARGS=--quick` for a shorter run.
+# Every benchmark prints a table; `make bench BENCH_ARGS=--quick` for a shorter run. The learning benchmark
+# trains for about 45 minutes and has a target of its own: `make bench-learning`.
 bench: setup
 	@for script in bench/bench_*.py; do \
+		[ "$$script" = bench/bench_learning.py ] && continue; \
 		echo "== $$script"; $(BIN)/python $$script $(BENCH_ARGS) || exit 1; \
 	done
+
+bench-learning: setup
+	$(BIN)/python bench/bench_learning.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) $(DEMO) bench-out .pytest_cache .hypothesis *.egg-info

@@ -28,10 +28,11 @@ $BIN/onebev-stats --raw deepaccident "$OUT/deepaccident-raw" --plot "$OUT/deepac
 step "4/7 preview of one frame"
 $BIN/onebev-show "$OUT/nuscenes360" --split mini_val --index 0 --out "$OUT/nuscenes360-frame.png"
 
-# mini_val is the split the demo reports, so training never looks at it (--eval-every 0: no best.pt picked
-# on it); the final weights, last.pt, are what is scored.
+# mini_val is the split the demo reports, so nothing is selected on it: it is scored every 3 epochs for the
+# learning curve only (--keep-best false: no best.pt), and the final weights, last.pt, are what is evaluated.
 step "5/7 train the tiny model (CPU) on mini_train"
-$BIN/onebev-train --data "$OUT/nuscenes360" --config tiny --out "$OUT/run" --eval-every 0
+$BIN/onebev-train --data "$OUT/nuscenes360" --config tiny --out "$OUT/run" --keep-best false
+cp "$OUT/run/learning.png" "$OUT/learning.png"
 
 step "6/7 evaluate last.pt on mini_val against the prior baseline"
 $BIN/onebev-eval --data "$OUT/nuscenes360" --checkpoint "$OUT/run/last.pt" --split mini_val --baseline \
@@ -46,6 +47,7 @@ ls -1 "$OUT"/*.png "$OUT"/eval.json
 $BIN/python - "$OUT/eval.json" <<'SCORES'
 import json, sys
 report = json.load(open(sys.argv[1]))
-print(f"mini_val mIoU@max: tiny model ({report['checkpoint']}) {100 * report['miou@max']:.1f}, "
-      f"prior baseline {100 * report['prior']['miou@max']:.1f}")
+model, prior = report["miou@max"], report["prior"]["miou@max"]
+print(f"mini_val mIoU@max: tiny model ({report['checkpoint']}) {100 * model:.1f}, "
+      f"prior baseline {100 * prior:.1f} ({model / prior:.2f}x)")
 SCORES

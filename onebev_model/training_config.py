@@ -76,7 +76,7 @@ class TrainConfig:
     mirror_augment: bool = field(default=False, metadata=_help("random panorama mirror, BEV flipped to match"))
     train_split: str = field(default="train", metadata=_help("split trained on"))
     val_split: str = field(default="val", metadata=_help("split evaluated after each epoch"))
-    eval_every: int = field(default=1, metadata=_help("evaluate and keep best.pt every N epochs (0 = never)"))
+    eval_every: int = field(default=1, metadata=_help("score the val split every N epochs (0 = never)"))
     keep_best: bool = field(
         default=True, metadata=_help("keep RUN/best.pt by val mIoU (false: val is only scored, a held-out curve)")
     )
