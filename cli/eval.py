@@ -47,4 +47,7 @@ def main(data: Path, checkpoint: Path, split: str, json_path: Path | None, basel
         click.echo(f"mIoU@max: OneBEV {100 * report.scores['miou@max']:.1f} vs prior baseline "
                    f"{100 * report.prior['miou@max']:.1f}")
     if json_path is not None:
-        report.write_json(json_path)
+        try:
+            report.write_json(json_path)
+        except OneBevError as error:  # a full disk or a read-only folder: the scores above are still shown
+            raise user_error(error) from None

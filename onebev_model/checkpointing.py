@@ -14,7 +14,7 @@ from __future__ import annotations
 import random
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
@@ -25,13 +25,50 @@ from stitcher.atomic import write_atomic
 from stitcher.errors import DataError, OneBevError
 
 
+class _ErrorKeepingFile:
+    """A binary file for ``torch.save`` that keeps the OSError of a write the file system refused.
+
+    torch turns a failed write into its own RuntimeError (``unexpected pos ...``) without the errno;
+    the kept OSError says why (ENOSPC, EROFS, ...), so the caller can name the cause.
+    """
+
+    def __init__(self, handle: BinaryIO):
+        self.handle = handle
+        self.error: OSError | None = None
+
+    def write(self, data: bytes) -> int:
+        try:
+            return self.handle.write(data)
+        except OSError as error:
+            self.error = error
+            raise
+
+    def flush(self) -> None:
+        self.handle.flush()
+
+
 def save_atomic(state: dict[str, Any], path: Path) -> None:
-    """Write ``state`` to ``path`` atomically."""
-    write_atomic(path, lambda temporary: torch.save(state, temporary))
+    """Write ``state`` to ``path`` atomically: the file is whole or untouched.
+
+    A write the file system refuses raises the :class:`~stitcher.atomic.WriteError` naming ``path`` and the
+    cause, and leaves no temporary file.
+    """
+
+    def write(temporary: Path) -> None:
+        with open(temporary, "wb") as handle:
+            kept = _ErrorKeepingFile(handle)
+            try:
+                torch.save(state, kept)
+            except RuntimeError:
+                if kept.error is None:
+                    raise
+                raise kept.error from None
+
+    write_atomic(path, write)
 
 
 def copy_atomic(source: Path, target: Path) -> None:
-    """Copy ``source`` to ``target`` atomically (best.pt from last.pt)."""
+    """Copy ``source`` to ``target`` atomically (RUN/last.pt from a new RUN/best.pt)."""
     write_atomic(target, lambda temporary: shutil.copyfile(source, temporary))
 
 

@@ -4,7 +4,9 @@ A :class:`ShardDataset` indexes frames from the manifest's per-shard frame count
 opens no HDF5 file: each DataLoader worker opens the shards it touches itself (h5py handles never
 cross into a worker). :func:`shard_loader` starts the workers from a clean forkserver process. A sample is the panorama decoded by ``stitcher.codec``, resized to the
 network input with bilinear interpolation (as the reference pipeline does), converted to RGB, plus
-its BEV masks; :func:`collate` turns a list of samples into float tensors.
+its BEV masks; :func:`collate` turns a list of samples into float tensors. A frame that cannot be read (a
+damaged or cut shard) is a one-line DataError naming the shard file, the frame, the split and ``onebev-verify``
+(:meth:`ShardDataset.broken_frame`), from a DataLoader worker too (:func:`worker_error_message`).
 
 BEV masks are ``bev[c, i, j]`` with i the lidar x index (left to right) and j the lidar y index
 (back to front); panorama column azimuths follow :func:`stitcher.panorama.column_azimuth`.
@@ -77,8 +79,13 @@ class ShardDataset(Dataset):
         seed: int = 0,
         bev_size: tuple[int, int] | None = None,
         range_m: Sequence[float] | None = None,
+        split: str | None = None,
+        root: str | Path | None = None,
     ):
         self.paths = [Path(path) for path, _ in shards]
+        self.split = split
+        self.root = None if root is None else Path(root)
+        """The split's name and its shard folder, for errors naming a broken frame; None when unknown."""
         self.classes = tuple(classes)
         self.bev_size = None if bev_size is None else tuple(bev_size)
         self.range_m = None if range_m is None else tuple(range_m)
@@ -98,7 +105,7 @@ class ShardDataset(Dataset):
         paths = manifest_shards(manifest, data_dir, split)
         frames = [entry["frames"] for entry in manifest["splits"][split]["shards"]]
         return cls(list(zip(paths, frames)), manifest["classes"], input_size, bev_size=manifest["bev"]["size"],
-                   range_m=manifest["bev"]["range_m"], **options)
+                   range_m=manifest["bev"]["range_m"], split=split, root=data_dir, **options)
 
     def __getstate__(self) -> dict[str, object]:
         """What a worker receives: everything but the open HDF5 readers, which each process opens itself."""
@@ -129,20 +136,41 @@ class ShardDataset(Dataset):
         }
 
     def frame(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """The stored frame as it is: (H, W, 3) uint8 BGR panorama and (C, X, Y) uint8 masks."""
+        """The stored frame as it is: (H, W, 3) uint8 BGR panorama and (C, X, Y) uint8 masks.
+
+        A frame that cannot be read or decoded raises the one-line :meth:`broken_frame` DataError.
+        """
         shard, row = self.locate(index)
-        source = f"{self.paths[shard]} frame {row}"
         encoded = self._read(shard, row, ShardReader.pano_bytes)
-        return decode_panorama(encoded, source), self.bev(index)
+        try:
+            pano = decode_panorama(encoded, "panorama")
+        except DataError as error:
+            raise self.broken_frame(index, str(error)) from None
+        return pano, self.bev(index)
 
     def bev(self, index: int) -> np.ndarray:
         """Only the (C, X, Y) uint8 masks of a frame, without decoding its panorama."""
         shard, row = self.locate(index)
         bev = self._read(shard, row, ShardReader.bev)
         if bev.ndim != 3 or bev.shape[0] != len(self.classes):
-            raise DataError(f"{self.paths[shard]} frame {row}: BEV label of shape {bev.shape}, "
-                            f"expected ({len(self.classes)}, X, Y)")
+            raise self.broken_frame(index, f"BEV label of shape {bev.shape}, expected ({len(self.classes)}, X, Y)")
         return bev
+
+    def broken_frame(self, index: int, what: str) -> DataError:
+        """The error for a frame that cannot be read: one line naming the shard file, the frame in it, the
+        split and the frame's place there, what is wrong, and ``onebev-verify`` to check the rest of the data.
+
+        A shard damaged in one frame is often damaged in others (a bad copy, a failing disk); the user
+        learns of the first one met here, onebev-verify finds them all.
+        """
+        shard, row = self.locate(index)
+        path = self.paths[shard]
+        for prefix in (f"{path}: ", f"frame {row}: "):  # the reader's own naming, said once here
+            what = what.removeprefix(prefix)
+        where = "" if self.split is None else f" (split {self.split}, frame {index} of {len(self)})"
+        folder = "its shard folder" if self.root is None else str(self.root)
+        return DataError(f"{path}: frame {row}{where}: {' '.join(what.split())}; "
+                         f"run onebev-verify {folder} to check the whole benchmark")
 
     def mean_mask(self) -> np.ndarray:
         """Per-pixel mean of every class's mask over the split, (C, X, Y) float32: the prior baseline."""
@@ -161,13 +189,16 @@ class ShardDataset(Dataset):
         return self._readers[shard]
 
     def _read(self, shard: int, row: int, method: Callable[[ShardReader, int], Any]) -> Any:
-        """``method(reader, row)`` on the shard's reader; any failure re-raised naming the file and frame."""
+        """``method(reader, row)`` on the shard's reader; a damaged or short shard is a :meth:`broken_frame`."""
+        reader, index = self._reader(shard), self._starts[shard] + row
         try:
-            return method(self._reader(shard), row)
+            return method(reader, row)
         except DataError as error:
-            if f"frame {row}" in str(error):
-                raise
-            raise DataError(f"{error} (reading frame {row})") from error
+            raise self.broken_frame(index, str(error)) from None
+        except IndexError:  # the shard holds fewer frames than the manifest lists
+            listed = self._starts[shard + 1] - self._starts[shard]
+            raise self.broken_frame(index, f"the shard holds {len(reader)} frames, the manifest lists {listed}") \
+                from None
 
     def _augment(self, image: np.ndarray, bev: np.ndarray, index: int) -> tuple[np.ndarray, np.ndarray]:
         if not (self.shift_augment or self.mirror_augment):

@@ -6,6 +6,9 @@ reports, writes logs and checkpoints; evaluation is split over the ranks and its
 which gives exactly the single-process numbers. Checkpoints are written at the end of every epoch
 with everything needed to continue bit-exactly on CPU: weights, optimiser, LR schedule, grad scaler,
 counters and every process's RNG state (data order and augmentations are seeded per epoch).
+Every file is written whole or not at all (checkpoints and config.json atomically, log rows appended or cut
+back): a write the file system refuses (full, read-only) is a one-line WriteError naming the file, and the
+previous epoch's RUN/last.pt stays as it was, ready for ``--resume``.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import json
 import math
 import os
 import platform
+import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -35,7 +39,7 @@ from onebev_model.checkpointing import (
 from onebev_model.data import ShardDataset, shard_loader, worker_error_message
 from onebev_model.metrics import SplitScores, ring_masks
 from onebev_model.training_config import TrainConfig
-from stitcher.atomic import write_text_atomic
+from stitcher.atomic import append_text, make_folder, write_text_atomic
 from stitcher.errors import DataError, OneBevError
 from stitcher.shards import read_manifest
 
@@ -221,23 +225,56 @@ def keep_log_rows(path: Path, keep, *, jsonl: bool) -> None:
     write_text_atomic(path, "".join(kept))
 
 
-def open_tensorboard(run_dir: Path):
-    """A TensorBoard writer under RUN/tensorboard when the package is installed, else None.
+def _tensorboard_off(error: Exception, stacklevel: int) -> None:
+    """The one-line warning that TensorBoard logging stopped, and why."""
+    first_line = next(iter(str(error).strip().splitlines()), "")
+    warnings.warn(f"TensorBoard logging is off: {type(error).__name__}: {first_line}", stacklevel=stacklevel + 1)
+
+
+class TensorBoardLog:
+    """A TensorBoard writer whose failures once open (a full disk, a folder turned read-only) warn once and end
+    its logging, never the run: training's own logs and checkpoints meet such a disk and report it.
+
+    TensorBoard's writer thread may still print the failure's traceback itself (it writes asynchronously).
+    """
+
+    def __init__(self, writer: Any):
+        self._writer = writer
+
+    def add_scalar(self, tag: str, value: float, step: int) -> None:
+        """Log one scalar (nothing once logging is off)."""
+        if self._writer is not None:
+            try:
+                self._writer.add_scalar(tag, value, step)
+            except Exception as error:  # whatever the writer raises: see the class docstring
+                self._writer = None
+                _tensorboard_off(error, stacklevel=2)
+
+    def close(self) -> None:
+        """Flush and close the event file."""
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            try:
+                writer.close()
+            except Exception as error:  # as in add_scalar
+                _tensorboard_off(error, stacklevel=2)
+
+
+def open_tensorboard(run_dir: Path) -> TensorBoardLog | None:
+    """A TensorBoard log under RUN/tensorboard when the package is installed, else None.
 
     TensorBoard is optional logging: an installed one that cannot open (a mismatched protobuf, an unwritable
-    folder, ...) gives a one-line warning and None, never a failed training run.
+    folder, ...) gives a one-line warning and None, and one that fails later warns and stops
+    (:class:`TensorBoardLog`), never a failed training run.
     """
     if importlib.util.find_spec("tensorboard") is None:
         return None
     try:
         from torch.utils.tensorboard import SummaryWriter
 
-        return SummaryWriter(str(run_dir / "tensorboard"))
+        return TensorBoardLog(SummaryWriter(str(run_dir / "tensorboard")))
     except Exception as error:  # anything at all: see the docstring
-        import warnings
-
-        first_line = next(iter(str(error).strip().splitlines()), "")
-        warnings.warn(f"TensorBoard logging is off: {type(error).__name__}: {first_line}", stacklevel=2)
+        _tensorboard_off(error, stacklevel=2)
         return None
 
 
@@ -338,7 +375,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
     loss_log, metrics_log = run_dir / "train_log.csv", run_dir / "metrics.jsonl"
     tensorboard = None
     if master:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        make_folder(run_dir)
         config_record = {
             "train": cfg.to_dict(), "data": str(data_dir), "dataset": manifest["dataset"], "classes": classes,
             "world_size": runtime.world_size, "device": str(device), "steps_per_epoch": steps_per_epoch,
@@ -404,8 +441,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
             group_loss = 0.0
         epoch += 1
         if master:
-            with loss_log.open("a") as handle:
-                handle.writelines(rows)
+            append_text(loss_log, "".join(rows))
 
         # ---- evaluation (all ranks share the frames), rank 0 logs it
         evaluated = val_set is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs)
@@ -419,8 +455,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
             reporter.info(f"epoch {epoch}: mean loss {sum(epoch_losses) / len(epoch_losses):.4f}, "
                           f"val mIoU@max {100 * summary['miou@max']:.1f} (prior {100 * summary['prior_miou@max']:.1f})")
             if master:
-                with metrics_log.open("a") as handle:
-                    handle.write(json.dumps(summary) + "\n")
+                append_text(metrics_log, json.dumps(summary) + "\n")
                 if tensorboard is not None:
                     tensorboard.add_scalar("val/miou@max", summary["miou@max"], step)
 
@@ -439,9 +474,12 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
                 "scaler": scaler.state_dict(), "epoch": epoch, "step": step, "rng": rng_states,
                 "best_miou": best_miou, "classes": classes, "dataset": manifest["dataset"], "label_prior": prior,
             }
-            save_atomic(state, last_path)
+            # best.pt first: when a write fails, best.pt is never older than the best_miou last.pt records
             if improved:
-                copy_atomic(last_path, best_path)
+                save_atomic(state, best_path)
+                copy_atomic(best_path, last_path)
+            else:
+                save_atomic(state, last_path)
         if runtime.distributed:
             dist.barrier()
     if tensorboard is not None:

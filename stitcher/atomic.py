@@ -126,3 +126,31 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """:func:`write_atomic` of ``text`` as UTF-8."""
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def make_folder(path: str | os.PathLike) -> None:
+    """Create the folder ``path`` with its parents (an existing one is fine); a refusal is a :class:`WriteError`."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise write_failure(path, error) from None
+
+
+def append_text(path: str | os.PathLike, text: str) -> None:
+    """Append ``text`` as UTF-8 to the file ``path`` (created if absent), whole or not at all: a log's new rows.
+
+    A write the file system refuses cuts the file back to the length it had and raises the :class:`WriteError`
+    naming ``path``, so a later reader never meets half a row.
+    """
+    data = memoryview(text.encode("utf-8"))
+    try:
+        with open(path, "ab", buffering=0) as handle:  # unbuffered: a refused write fails here, not at close
+            start = handle.seek(0, os.SEEK_END)
+            try:
+                while data:
+                    data = data[handle.write(data):]
+            except OSError:
+                handle.truncate(start)
+                raise
+    except OSError as error:
+        raise write_failure(path, error) from None

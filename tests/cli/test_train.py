@@ -1,16 +1,22 @@
 """Training end to end on toy shards (CPU, ``tiny`` at 32x512): loss, logs, checkpoints, exact resume,
-NaN stop, torchrun with two gloo processes, and the eval / predict commands on the trained run."""
+NaN stop, torchrun with two gloo processes, and the eval / predict commands on the trained run; a full disk,
+a read-only folder and damaged shards met by training and evaluation, on real file systems and real files."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import re
 import shutil
 import subprocess
 import sys
+import time
+import warnings
 from pathlib import Path
 
+import click
 import cv2
 import numpy as np
 import pytest
@@ -19,14 +25,15 @@ from click.testing import CliRunner
 
 from cli.eval import main as eval_main
 from cli.predict import main as predict_main
-from cli.train import main as train_main
+from cli.train import draw_learning_curve, main as train_main
 from onebev_model import OneBEV
 from onebev_model.checkpointing import checkpoint_config
 from onebev_model.training_config import PRESETS, TrainConfig, parse_value, resolve
-from onebev_model.training import TrainingDiverged, WarmupCosine, train
+from onebev_model.training import TrainingDiverged, WarmupCosine, open_tensorboard, train
 from stitcher.errors import OneBevError
 from stitcher.preview import prediction_figure_size_px
-from tests.support import write_toy_shards
+from tests.support import (assert_fails_naming, flip_panorama_bytes, remount, small_file_system, temporaries,
+                           truncate_file, write_toy_shards)
 
 # Two optimiser steps per epoch on four frames; a high drop-path rate makes the losses depend on the RNG state.
 TOY_OPTIONS = {"input_size": "32x512", "epochs": "3", "num_workers": "0", "warmup_epochs": "0",
@@ -263,3 +270,139 @@ def test_torchrun_two_processes_train_and_write_one_checkpoint(toy, tmp_path):
     assert (saved["epoch"], saved["step"]) == (1, 1) and len(saved["rng"]) == 2
     assert json.loads((run / "metrics.jsonl").read_text())["frames"] == 2
     assert sorted(p.name for p in run.glob("*.pt")) == ["best.pt", "last.pt"]
+
+
+# ---- a full disk, a read-only folder and damaged shards, for real (a small tmpfs; bytes changed in the files)
+
+
+def toy_flags(**changed: str) -> list[str]:
+    """TOY_OPTIONS (with ``changed``) as command-line flags."""
+    return [text for name, value in {**TOY_OPTIONS, **changed}.items()
+            for text in (f"--{name.replace('_', '-')}", value)]
+
+
+def test_a_full_disk_stops_training_in_one_line_and_resume_finishes_the_run(toy, trained, tmp_path):
+    """The disk holds one checkpoint and a half: epoch 1's fits, epoch 2's temporary file fills the disk."""
+    size = (trained / "last.pt").stat().st_size
+    with small_file_system(tmp_path / "fs", size * 3 // 2) as fs:
+        run = fs / "run"
+        command = ["--data", str(toy), "--config", "tiny", "--out", str(run), "--device", "cpu",
+                   *toy_flags(epochs="2", keep_best="false")]
+        full = CliRunner().invoke(train_main, command)
+        assert_fails_naming(full, f"{run}/last.pt: cannot write: No space left on device (ENOSPC)")
+        assert "Traceback" not in full.output and temporaries(fs) == []
+        assert checkpoint(run)["epoch"] == 1  # the last good checkpoint, whole
+        remount(fs, "size=64m")  # space freed
+        resumed = CliRunner().invoke(train_main, ["--data", str(toy), "--out", str(run), "--resume", "--device", "cpu"])
+        assert resumed.exit_code == 0, resumed.output
+        assert checkpoint(run)["epoch"] == 2 and (run / "learning.png").is_file()
+        assert losses(run) == pytest.approx(losses(trained)[:4], abs=1e-6)  # as if never interrupted
+
+
+def test_a_read_only_run_folder_stops_training_in_one_line(toy, trained, tmp_path):
+    with small_file_system(tmp_path / "fs", 64 << 20) as fs:
+        run = fs / "run"
+        shutil.copytree(trained, run)
+        remount(fs, "ro")
+        fresh = CliRunner().invoke(train_main, ["--data", str(toy), "--config", "tiny", "--out", str(fs / "new"),
+                                                "--device", "cpu", *toy_flags()])
+        assert_fails_naming(fresh, f"{fs}/new: cannot write: Read-only file system (EROFS)")
+        resumed = CliRunner().invoke(train_main, ["--data", str(toy), "--out", str(run), "--resume", "--epochs", "4",
+                                                  "--device", "cpu"])
+        assert_fails_naming(resumed, f"{run}/config.json: cannot write: Read-only file system (EROFS)")
+        assert "Traceback" not in fresh.output + resumed.output
+        assert (run / "last.pt").read_bytes() == (trained / "last.pt").read_bytes()
+
+
+@pytest.mark.parametrize("fault", ["full", "read-only"])
+def test_eval_json_that_cannot_be_written_is_one_line(toy, trained, tmp_path, fault):
+    with small_file_system(tmp_path / "fs", 64 << 10) as fs:
+        if fault == "full":
+            with contextlib.suppress(OSError):
+                (fs / "filler").write_bytes(bytes(128 << 10))
+        else:
+            remount(fs, "ro")
+        report = fs / "scores.json"
+        result = CliRunner().invoke(eval_main, ["--data", str(toy), "--checkpoint", str(trained / "last.pt"),
+                                                "--split", "mini_val", "--json", str(report), "--device", "cpu"])
+        cause = "No space left on device (ENOSPC)" if fault == "full" else "Read-only file system (EROFS)"
+        assert_fails_naming(result, f"{report}: cannot write: {cause}")
+        assert "Traceback" not in result.output and not report.exists() and temporaries(fs) == []
+
+
+DAMAGE = {"flipped": lambda shard: flip_panorama_bytes(shard, frame=1), "truncated": truncate_file}
+
+
+def damaged_copy(toy: Path, where: Path, split: str, damage: str) -> Path:
+    """A copy of the toy shards whose only shard of ``split`` is damaged: frame 1's panorama header inverted
+    (it no longer decodes), or the file cut in half (it no longer opens)."""
+    shutil.copytree(toy, where)
+    DAMAGE[damage](where / split / "shard-00000.h5")
+    return where
+
+
+def assert_names_the_broken_frame(result, data: Path, split: str, damage: str) -> None:
+    """One error line naming the shard, the frame, the split and onebev-verify; no traceback."""
+    frame = r"frame 1 \(split {split}, frame 1 of" if damage == "flipped" else r"frame \d \(split {split}, frame \d of"
+    cause = "panorama: not a readable image" if damage == "flipped" else "not a readable HDF5 file"
+    assert_fails_naming(result, f"{data}/{split}/shard-00000.h5: frame ")
+    line = next(line for line in result.output.splitlines() if line.startswith("Error:"))
+    assert re.search(frame.format(split=split) + r" \d+\): " + cause, line), line
+    assert line.endswith(f"; run onebev-verify {data} to check the whole benchmark")
+    assert "Traceback" not in result.output and "DataLoader" not in result.output
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+@pytest.mark.parametrize("damage", ["flipped", "truncated"])
+def test_a_damaged_training_shard_is_named_and_the_last_checkpoint_stays(toy, trained, tmp_path, damage, workers):
+    data, run = damaged_copy(toy, tmp_path / "data", "mini_train", damage), tmp_path / "run"
+    shutil.copytree(trained, run)
+    kept = {name: (run / name).read_bytes() for name in ("last.pt", "best.pt")}
+    result = CliRunner().invoke(train_main, ["--data", str(data), "--out", str(run), "--resume", "--epochs", "4",
+                                             "--num-workers", str(workers), "--device", "cpu"])
+    assert_names_the_broken_frame(result, data, "mini_train", damage)
+    assert {name: (run / name).read_bytes() for name in kept} == kept and temporaries(run) == []
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+@pytest.mark.parametrize("damage", ["flipped", "truncated"])
+def test_a_damaged_shard_met_by_eval_is_named(toy, trained, tmp_path, damage, workers):
+    data, report = damaged_copy(toy, tmp_path / "data", "mini_val", damage), tmp_path / "scores.json"
+    result = CliRunner().invoke(eval_main, ["--data", str(data), "--checkpoint", str(trained / "last.pt"),
+                                            "--split", "mini_val", "--num-workers", str(workers), "--json",
+                                            str(report), "--device", "cpu"])
+    assert_names_the_broken_frame(result, data, "mini_val", damage)
+    assert not report.exists()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # TensorBoard's writer thread
+def test_tensorboard_on_a_disk_that_fills_up_warns_once_and_stops(tmp_path):
+    pytest.importorskip("tensorboard")
+    with small_file_system(tmp_path / "fs", 64 << 10) as fs:
+        log = open_tensorboard(fs)
+        with contextlib.suppress(OSError):
+            (fs / "filler").write_bytes(bytes(1 << 20))
+        deadline = time.monotonic() + 30
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            step = 0
+            while not caught and time.monotonic() < deadline:  # its thread appends each record: a page, then full
+                step += 1
+                log.add_scalar("train/loss", 1.0, step)
+                time.sleep(0.002)
+            log.add_scalar("train/loss", 1.0, step + 1)
+            log.close()
+        off = "TensorBoard logging is off: OSError: [Errno 28] No space left on device"
+        assert [str(w.message) for w in caught] == [off]
+
+
+def test_a_learning_curve_that_does_not_fit_is_one_line(trained, tmp_path):
+    with small_file_system(tmp_path / "fs", 1 << 20) as fs:
+        run = fs / "run"
+        shutil.copytree(trained, run, ignore=shutil.ignore_patterns("*.pt", "tensorboard"))
+        with contextlib.suppress(OSError):
+            (fs / "filler").write_bytes(bytes(2 << 20))
+        with pytest.raises(click.ClickException) as raised:
+            draw_learning_curve(run)
+        assert raised.value.message == f"{run}/learning.png: cannot write the picture (No space left on device)"
+        assert not (run / "learning.png").exists() and temporaries(fs) == []

@@ -8,6 +8,7 @@ the class, so the picture determines the label through the real panorama geometr
 from __future__ import annotations
 
 import pickle
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +26,7 @@ from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.panorama import column_azimuth
 from stitcher.shards import ShardWriter
-from tests.support import BEV, bev_azimuth, toy_frame, write_toy_shards
+from tests.support import BEV, bev_azimuth, edit_manifest, toy_frame, write_toy_shards
 
 
 @pytest.fixture(scope="module")
@@ -65,13 +66,30 @@ def test_corrupt_shard_names_file_and_frame(tmp_path):
     shard.write_bytes(shard.read_bytes()[:500])  # truncated, as by a killed copy
     dataset = ShardDataset.from_manifest(out, "train", (24, 384))
     dataset[0]  # the intact shard still reads
-    with pytest.raises(DataError, match=r"shard-00001\.h5.*frame 0"):
+    named = (rf"^{re.escape(str(shard))}: frame 0 \(split train, frame 2 of 3\): not a readable HDF5 file .*; "
+             rf"run onebev-verify {re.escape(str(out))} ")
+    with pytest.raises(DataError, match=named):
         dataset[2]
+    with pytest.raises(DataError, match=named):
+        dataset.mean_mask()  # the labels alone meet it too
     loader = shard_loader(dataset, batch_size=1, num_workers=1)
-    with pytest.raises(DataError) as caught:
+    with pytest.raises(DataError, match=named) as caught:
         list(batches(loader))
-    message = str(caught.value)
-    assert "\n" not in message and "shard-00001.h5" in message and "frame 0" in message
+    assert "\n" not in str(caught.value)
+
+
+def test_a_shard_shorter_than_its_manifest_entry_names_the_missing_frame(tmp_path):
+    out = write_toy_shards(tmp_path, {"train": 3}, shard_size=2)
+
+    def one_frame_more(manifest: dict) -> None:
+        manifest["splits"]["train"]["frames"] = 4
+        manifest["splits"]["train"]["shards"][1]["frames"] = 2
+
+    edit_manifest(out, one_frame_more)
+    dataset = ShardDataset.from_manifest(out, "train", (24, 384))
+    with pytest.raises(DataError, match=rf"shard-00001\.h5: frame 1 \(split train, frame 3 of 4\): the shard holds "
+                                        rf"1 frames, the manifest lists 2; run onebev-verify {re.escape(str(out))} "):
+        dataset[3]
 
 
 def test_dataset_reaches_a_worker_without_its_open_readers(toy):
@@ -116,7 +134,8 @@ def test_truncated_jpeg_panorama_is_refused_naming_shard_and_frame(tmp_path):
         writer.append(pano=cut, bev=bev, frame_id="train-0", scene="scene-0", timestamp=0)
         writer.commit()
     dataset = ShardDataset([(out / "train" / "shard-00000.h5", 1)], NUSCENES_CLASSES, (24, 384))
-    with pytest.raises(DataError, match=r"shard-00000\.h5 frame 0: truncated JPEG"):
+    with pytest.raises(DataError, match=r"shard-00000\.h5: frame 0: panorama: truncated JPEG .*; run onebev-verify "
+                                        r"its shard folder to check the whole benchmark$"):
         dataset[0]
 
 
