@@ -86,12 +86,14 @@ def throughput(geometry: Geometry, cache_dir: str, processes: int, frames: int) 
     return sum(r[0] for r in results), sum(r[1] for r in results), max(r[2] for r in results)
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    return float(10 * np.log10(255.0**2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)))
+def psnr(a: np.ndarray, b: np.ndarray, table: LookupTable) -> float:
+    """PSNR in dB over the pixels some camera of ``table`` sees (the others are black, not stitched)."""
+    error = (a.astype(np.float64) - b.astype(np.float64)) ** 2
+    return float(10 * np.log10(255.0**2 / np.mean(error[table.coverage > 0])))
 
 
 def quality_rows() -> list[str]:
-    """PSNR of each geometry against ideal panoramas: synthetic frames and a sky at infinity."""
+    """PSNR of each geometry against ideal panoramas over the pixels it sees: synthetic frames, a sky at infinity."""
     from stitcher.synth import make_nuscenes
     from stitcher.synth.far_scene import far_scene
     from stitcher.synth.rig import nuscenes_rig
@@ -112,11 +114,13 @@ def quality_rows() -> list[str]:
             images = [cv2.imread(str(Path(out) / "root" / files[ch])) for ch in NUSCENES_CAMERAS]
             ideal = cv2.imread(str(ideal_path))
             rows.append(f"{'synthetic 400x225 ' + ideal_path.stem[:8]:<28}"
-                        + "".join(f"{psnr(t.stitch(images), ideal):18.2f}" for t in tables))
+                        + "".join(f"{psnr(t.stitch(images), ideal, t):18.2f}" for t in tables))
     rig = nuscenes_rig()
     images, ideal = far_scene(rig)
     tables = [build_lookup_table(rig, geometry) for geometry in variants]
-    rows.append(f"{'sky at infinity 1600x900':<28}" + "".join(f"{psnr(t.stitch(images), ideal):18.2f}" for t in tables))
+    rows.append(f"{'sky at infinity 1600x900':<28}"
+                + "".join(f"{psnr(t.stitch(images), ideal, t):18.2f}" for t in tables))
+    rows.append(f"{'seen fraction':<28}" + "".join(f"{t.seen_fraction:18.5f}" for t in tables))
     return rows
 
 

@@ -605,8 +605,20 @@ def _manifest(prepared: PreparedBuild, receipts: dict[int, Receipt]) -> dict[str
         splits=splits,
         skipped=[item for s in prepared.shards for item in receipts[s.ordinal].skipped],
         source={**_source_entry(source, prepared.splits, options), "shard_size": options.shard_size,
-                "rigs": prepared.rigs},
+                "rigs": prepared.rigs, "rig_coverage": _rig_coverage(prepared)},
     )
+
+
+def _rig_coverage(prepared: PreparedBuild) -> list[dict[str, Any]]:
+    """Per distinct rig of the plan, its fingerprint and the fraction of panorama pixels at least one
+    stitched camera sees (the rest are black), from its lookup table (cached by the build)."""
+    options = prepared.options
+    entries = []
+    for rig in _distinct_rigs(_frames(prepared.shards)):
+        table = get_lookup_table(rig, options.geometry, cache_dir=options.cache_dir, cameras=options.cameras,
+                                 on_cache_error=lambda error: None)
+        entries.append({"fingerprint": rig.fingerprint(), "seen_fraction": round(table.seen_fraction, 6)})
+    return entries
 
 
 # ---- size, time and space, before the pixel work -----------------------------------------------------

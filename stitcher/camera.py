@@ -1,9 +1,10 @@
-"""Pinhole cameras and six-camera rigs, the inputs of every stitching geometry.
+"""Calibrated cameras and camera rigs, the inputs of every stitching geometry.
 
-A :class:`Camera` carries what affects a lookup table: image size, intrinsics, the camera->ego
-rotation and translation (camera axes in OpenCV convention: x right, y down, z along the optical
-axis; ego axes: x forward, y left, z up, metres) and the nominal field of view used by the paper
-geometry. A :class:`Rig` is six cameras in the C1..C6 order of ``stitcher.classes``; a
+A :class:`Camera` carries what affects a lookup table: image size, intrinsics, lens model and
+distortion (``stitcher.lens``), the camera->ego rotation and translation (camera axes in OpenCV
+convention: x right, y down, z along the optical axis; ego axes: x forward, y left, z up, metres) and
+the nominal field of view used by the paper geometry. A :class:`Rig` is 2 to 12 cameras with a named
+front camera (the datasets' rigs: six in the C1..C6 order of ``stitcher.classes``, C4 in front); a
 :class:`RigPool` makes rigs that differ only by calibration noise one rig (one lookup table).
 """
 
@@ -16,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from pyquaternion import Quaternion
 
-from stitcher.classes import NOMINAL_FOV_DEG, NUSCENES_CAMERAS
+from stitcher import lens
+from stitcher.classes import NOMINAL_FOV_DEG, NUSCENES_CAMERAS, REFERENCE_CAMERA_INDEX
 from stitcher.errors import CalibrationError
 
 # Two cameras closer than this are one camera (DeepAccident recomputes its calibration per frame in
@@ -24,11 +26,12 @@ from stitcher.errors import CalibrationError
 POSITION_TOLERANCE_M = 1e-4
 ROTATION_TOLERANCE_RAD = 1e-5
 INTRINSICS_TOLERANCE = 1e-5  # relative to the largest intrinsic entry (0.01 px at f = 1000 px)
+MIN_CAMERAS, MAX_CAMERAS = 2, 12
 
 
 @dataclass(frozen=True, eq=False)
 class Camera:
-    """One calibrated pinhole camera.
+    """One calibrated camera.
 
     Attributes:
         name: sensor channel, e.g. ``CAM_FRONT`` or ``Camera_Front``.
@@ -36,11 +39,14 @@ class Camera:
         intrinsics: 3x3 matrix K (fx, fy, cx, cy in pixels).
         rotation: 3x3 camera->ego rotation matrix.
         translation: camera centre in the ego frame, metres, shape (3,).
-        nominal_fov_deg: horizontal FOV the paper geometry assumes (70 or 110 degrees).
+        nominal_fov_deg: horizontal FOV the paper geometry assumes (70 or 110 degrees); None for a
+            camera of a user's rig, which the paper geometry does not stitch.
         raw_focal: ``K[0,0], K[1,1]`` of the intrinsic matrix as the dataset file stores it, where
             that is not a plain pinhole K (DeepAccident folds the UE -> optical axis swap into it,
             so these are cx and 0); the paper geometry's radius offset reads these raw entries, as
             the authors' stitcher does. None: they are fx, fy.
+        model: lens model, ``pinhole``, ``radtan`` or ``fisheye`` (``stitcher.lens``).
+        distortion: the model's coefficients in OpenCV's order (empty for ``pinhole``).
     """
 
     name: str
@@ -49,8 +55,10 @@ class Camera:
     intrinsics: np.ndarray
     rotation: np.ndarray
     translation: np.ndarray
-    nominal_fov_deg: float
+    nominal_fov_deg: float | None
     raw_focal: tuple[float, float] | None = None
+    model: str = "pinhole"
+    distortion: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         for field in ("intrinsics", "rotation", "translation"):
@@ -59,6 +67,7 @@ class Camera:
             object.__setattr__(self, field, value)
         if self.raw_focal is not None:
             object.__setattr__(self, "raw_focal", tuple(float(v) for v in self.raw_focal))
+        object.__setattr__(self, "distortion", tuple(float(v) for v in self.distortion))
         self.validate()
 
     def validate(self) -> None:
@@ -77,8 +86,10 @@ class Camera:
             problem = f"focal length must be positive (fx={self.intrinsics[0, 0]}, fy={self.intrinsics[1, 1]})"
         elif not np.allclose(self.rotation @ self.rotation.T, np.eye(3), atol=1e-5):
             problem = "rotation is not orthonormal"
-        elif not 0 < self.nominal_fov_deg < 180:
+        elif self.nominal_fov_deg is not None and not 0 < self.nominal_fov_deg < 180:
             problem = f"nominal FOV {self.nominal_fov_deg} is not in (0, 180) degrees"
+        else:
+            problem = lens.problem(self.model, self.distortion)
         if problem:
             raise CalibrationError(f"camera {self.name}: {problem}")
 
@@ -98,12 +109,15 @@ class Camera:
     def matches(self, other: Camera) -> bool:
         """Whether ``other`` is this camera up to calibration noise (the module's tolerances).
 
-        Same name, image size and nominal FOV; centres within POSITION_TOLERANCE_M; rotations within
-        ROTATION_TOLERANCE_RAD of each other; intrinsics (and raw focal entries) within
-        INTRINSICS_TOLERANCE of the largest entry. Compared as values, so -0.0 equals 0.0.
+        Same name, image size, nominal FOV and lens model; centres within POSITION_TOLERANCE_M; rotations
+        within ROTATION_TOLERANCE_RAD of each other; intrinsics (and raw focal entries) within
+        INTRINSICS_TOLERANCE of the largest entry, distortion coefficients within INTRINSICS_TOLERANCE.
+        Compared as values, so -0.0 equals 0.0.
         """
-        if (self.name, self.width, self.height, self.nominal_fov_deg) != \
-                (other.name, other.width, other.height, other.nominal_fov_deg):
+        if (self.name, self.width, self.height, self.nominal_fov_deg, self.model, len(self.distortion)) != \
+                (other.name, other.width, other.height, other.nominal_fov_deg, other.model, len(other.distortion)):
+            return False
+        if np.abs(np.subtract(self.distortion, other.distortion)).max(initial=0.0) > INTRINSICS_TOLERANCE:
             return False
         if (self.raw_focal is None) != (other.raw_focal is None):
             return False
@@ -132,13 +146,15 @@ class Camera:
         K[0, 2] = (self.cx + 0.5) * sx - 0.5
         K[1, 2] = (self.cy + 0.5) * sy - 0.5
         return Camera(self.name, width, height, K, self.rotation, self.translation, self.nominal_fov_deg,
-                      self.raw_focal)
+                      self.raw_focal, self.model, self.distortion)
 
 
 @dataclass(frozen=True, eq=False)
 class Rig:
-    """Six cameras in C1..C6 order (BACK, BACK_LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT, BACK_RIGHT).
+    """2 to 12 cameras; ``front`` is the index of the camera that defines the panorama's forward direction.
 
+    The datasets' rigs are six cameras in C1..C6 order (BACK, BACK_LEFT, FRONT_LEFT, FRONT, FRONT_RIGHT,
+    BACK_RIGHT) with C4 in front, the default for six cameras; other rigs must name their front camera.
     ``convention`` names the geometry convention the rig was built for when its source builds a
     different rig per geometry (DeepAccident: ``paper`` or ``calibrated``, the geometry's
     ``rig_convention``); None (true camera->ego poses, e.g. nuScenes) fits every geometry. A geometry
@@ -147,11 +163,19 @@ class Rig:
 
     cameras: tuple[Camera, ...]
     convention: str | None = None
+    front: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
-        if len(self.cameras) != 6:
-            raise CalibrationError(f"a rig needs 6 cameras, got {len(self.cameras)}")
+        count = len(self.cameras)
+        if not MIN_CAMERAS <= count <= MAX_CAMERAS:
+            raise CalibrationError(f"a rig needs {MIN_CAMERAS} to {MAX_CAMERAS} cameras, got {count}")
+        if self.front is None:
+            if count != 6:
+                raise CalibrationError(f"a rig of {count} cameras needs a front camera")
+            object.__setattr__(self, "front", REFERENCE_CAMERA_INDEX)
+        elif not 0 <= self.front < count:
+            raise CalibrationError(f"front camera index {self.front} is not one of the {count} cameras")
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -168,23 +192,31 @@ class Rig:
 
     @property
     def mean_translation(self) -> np.ndarray:
-        """Mean of the six camera centres in the ego frame (metres): the panorama's viewpoint."""
+        """Mean of the camera centres in the ego frame (metres): the panorama's viewpoint."""
         return np.mean([c.translation for c in self.cameras], axis=0)
 
     def fingerprint(self) -> str:
-        """A stable hex digest of everything in the rig that affects a lookup table."""
+        """A stable hex digest of everything in the rig that affects a lookup table.
+
+        The lens and the front camera enter only where they differ from a pinhole and from C4 of six
+        cameras, so the datasets' rigs keep the digests (and cached tables) they always had.
+        """
         digest = hashlib.sha256()
+        if (len(self), self.front) != (6, REFERENCE_CAMERA_INDEX):
+            digest.update(f"front={self.front}|".encode())
         for cam in self.cameras:
             digest.update(f"{cam.name}|{cam.width}|{cam.height}|{cam.nominal_fov_deg!r}|".encode())
             for array in (cam.intrinsics, cam.rotation, cam.translation):
                 digest.update(np.ascontiguousarray(array, dtype="<f8").tobytes())
             if cam.raw_focal is not None:
                 digest.update(np.asarray(cam.raw_focal, dtype="<f8").tobytes())
+            if cam.model != "pinhole":
+                digest.update(f"{cam.model}|".encode() + np.asarray(cam.distortion, dtype="<f8").tobytes())
         return digest.hexdigest()[:16]
 
     def matches(self, other: Rig) -> bool:
         """Whether ``other`` has this rig's convention and every camera matches (:meth:`Camera.matches`)."""
-        return self.convention == other.convention and len(self) == len(other) \
+        return self.convention == other.convention and len(self) == len(other) and self.front == other.front \
             and all(a.matches(b) for a, b in zip(self, other))
 
     @classmethod

@@ -17,10 +17,11 @@ from stitcher.errors import OneBevError
 
 @dataclass(frozen=True)
 class CameraSubset:
-    """Kept cameras as indices into the rig's C1..C6 order, with the dataset's channel names.
+    """Kept cameras as indices into the rig's order (C1..C6 for the datasets), with the cameras' names.
 
     Attributes:
-        names: every camera of the dataset, C1..C6 (``NUSCENES_CAMERAS`` or ``DEEPACCIDENT_CAMERAS``).
+        names: every camera of the rig: the dataset's C1..C6 (``NUSCENES_CAMERAS`` or ``DEEPACCIDENT_CAMERAS``),
+            or a rig file's camera names.
         kept: indices of the kept cameras, ascending, at least one.
     """
 

@@ -83,6 +83,19 @@ class PaperGeometry(Geometry):
     def sampling(self, rig: Rig, index: int, pano_size: tuple[int, int], columns: np.ndarray) -> CameraSampling:
         return geometry_paper.camera_sampling(rig, index, pano_size, columns)
 
+    def check_rig(self, rig: Rig) -> None:
+        """Also refuse any rig but the datasets' six pinhole cameras with C4 in front, the only rigs the
+        authors' model is defined for (nominal FOVs per camera, yaw and pitch measured from C4).
+
+        Raises:
+            CalibrationError: one line naming the geometry.
+        """
+        super().check_rig(rig)
+        if not geometry_paper.is_dataset_rig(rig):
+            raise CalibrationError(f"the {self.name!r} geometry is defined for the six-camera nuScenes and "
+                                   f"DeepAccident rigs only (six pinhole cameras, C4 in front), not this rig "
+                                   f"of {len(rig)} cameras; use --geometry calibrated")
+
 
 @dataclass(frozen=True)
 class CalibratedGeometry(Geometry):

@@ -2,10 +2,12 @@
 
 Every panorama ray d (panorama frame, ``stitcher.panorama``) is turned to the ego frame with
 ``panorama_to_ego(front_yaw)``, meets a sphere of radius rho metres around the mean camera centre O
-at X = O + rho d (rho = inf: the direction alone), and X is projected into each camera with its full
-intrinsics K and camera->ego pose (R, t): h = K R^T (X - t). Dividing by rho keeps it finite:
-h ~ K R^T d + K R^T (O - t) / rho. Overlaps are blended with feathered weights that fall smoothly
-to zero towards each image border, so seams fade instead of showing as steps.
+at X = O + rho d (rho = inf: the direction alone), and X is projected into each camera with its
+camera->ego pose (R, t) and its lens (``stitcher.lens``): for a pinhole h = K R^T (X - t), divided by
+rho to stay finite, h ~ K R^T d + K R^T (O - t) / rho; for a distorted lens the camera-frame point
+R^T (X - t) / rho goes through the lens model. A camera contributes only where it sees the pixel
+(honest coverage); overlaps are blended with feathered weights that fall smoothly to zero towards
+each image border, so seams fade instead of showing as steps.
 """
 
 from __future__ import annotations
@@ -14,22 +16,18 @@ import math
 
 import numpy as np
 
+from stitcher import lens
 from stitcher.camera import Camera, Rig
-from stitcher.classes import REFERENCE_CAMERA_INDEX
-from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, CameraSampling, panorama_to_ego, project_rays
+from stitcher.panorama import (PANO_HEIGHT, PANO_WIDTH, CameraSampling, homogeneous_rays, panorama_to_ego,
+                               project_rays)
 
 DEFAULT_SPHERE_RADIUS_M = 50.0  # best of 5, 10, 20, 50 m and inf on synthetic nuScenes frames (bench)
 FEATHER_FRACTION = 0.1  # feather width as a fraction of the image width (height for rows)
-# The real cameras leave thin gaps (the nuScenes rig: the bottom rows between cameras, and between
-# BACK and its neighbours at finite radii). Rays up to this fraction of the image size beyond the
-# border sample the border pixel with a weight so small that it only counts where no camera sees.
-EXTEND_FRACTION = 0.1
-FILL_WEIGHT = 1e-7
 
 
 def front_yaw(rig: Rig) -> float:
-    """Yaw in radians (ego frame) of the reference camera's optical axis: the panorama's forward."""
-    axis = rig[REFERENCE_CAMERA_INDEX].rotation[:, 2]
+    """Yaw in radians (ego frame) of the front camera's optical axis: the panorama's forward."""
+    axis = rig[rig.front].rotation[:, 2]
     return math.atan2(axis[1], axis[0])
 
 
@@ -44,25 +42,30 @@ def feather(distance: np.ndarray, width: float) -> np.ndarray:
 
 
 def pixel_rays(camera: Camera) -> np.ndarray:
-    """(H, W, 3) unit ego-frame rays through the camera's pixel centres: the inverse projection."""
+    """(H, W, 3) unit ego-frame directions through the camera's pixel centres: the inverse projection."""
     u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
-    pixels = np.stack([u, v, np.ones_like(u)], axis=-1)
-    rays = pixels @ (camera.rotation @ np.linalg.inv(camera.intrinsics)).T
-    return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    return lens.unproject(camera.model, camera.distortion, camera.intrinsics, u, v) @ camera.rotation.T
+
+
+def camera_frame(rig: Rig, index: int, sphere_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(matrix, offset) with p = matrix @ d + offset the sphere point of panorama ray d in camera ``index``'s
+    frame, divided by rho: R^T (O + rho d_ego - t) / rho (rho = inf leaves the pure rotation).
+
+    rho > 0 is checked where the choice is made (``stitcher.geometry.CalibratedGeometry``), so dividing
+    keeps every direction, and so every lens's view of it.
+    """
+    cam = rig[index]
+    matrix = cam.rotation.T @ panorama_to_ego(front_yaw(rig))
+    offset = cam.rotation.T @ (rig.mean_translation - cam.translation) / sphere_radius_m
+    return matrix, offset
 
 
 def projection(rig: Rig, index: int, sphere_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """(matrix, offset) with h = matrix @ d + offset ~ homogeneous pixel of camera ``index``.
-
-    d is a unit panorama-frame ray; h is K R^T (O + rho d_ego - t) divided by rho (positive, so the
-    pixel and the in-front test h2 > 0 are unchanged); rho = inf leaves the pure rotation. rho > 0 is
-    checked where the choice is made (``stitcher.geometry.CalibratedGeometry``).
-    """
-    cam = rig[index]
-    to_camera = cam.intrinsics @ cam.rotation.T
-    matrix = to_camera @ panorama_to_ego(front_yaw(rig))
-    offset = to_camera @ (rig.mean_translation - cam.translation) / sphere_radius_m
-    return matrix, offset
+    """(matrix, offset) with h = matrix @ d + offset ~ homogeneous pixel of pinhole camera ``index``:
+    :func:`camera_frame` through K (the pixel and the in-front test h2 > 0 are those of K R^T (X - t))."""
+    matrix, offset = camera_frame(rig, index, sphere_radius_m)
+    intrinsics = rig[index].intrinsics
+    return intrinsics @ matrix, intrinsics @ offset
 
 
 def camera_sampling(
@@ -72,20 +75,23 @@ def camera_sampling(
     """Sampling positions and feathered weights of camera ``index`` for a (H, W) panorama.
 
     ``columns`` selects the panorama columns computed (default all).
-    The weight is the feather where all four bilinear taps lie on the image ([0, W-1] x [0, H-1])
-    and the sphere point is in front of the camera; ``FILL_WEIGHT`` on the border pixel for rays up
-    to ``EXTEND_FRACTION`` of the image beyond it (gap filling); 0 elsewhere.
+    Honest coverage: the weight is the feather only where the camera sees the pixel, that is where
+    the sphere point is in front of the camera and the sample lies on the image, [0, W-1] x [0, H-1]
+    (so all four bilinear taps do); 0 elsewhere, and a pixel no camera sees stays black. "In front"
+    is the lens's own: z > 0 for pinhole and radtan, within the fold for a fisheye (which may see
+    behind its image plane). The lens model only changes the sampling positions here; the table
+    stitches as a pinhole one does.
     """
     cam = rig[index]
-    x, y, z = project_rays(*projection(rig, index, sphere_radius_m), *pano_size, columns)
+    if cam.model == "pinhole":
+        x, y, z = project_rays(*projection(rig, index, sphere_radius_m), *pano_size, columns)
+        seen = z > 0
+    else:
+        point = homogeneous_rays(*camera_frame(rig, index, sphere_radius_m), *pano_size, columns)
+        u, v, seen = lens.project(cam.model, cam.distortion, cam.intrinsics, *point)
+        x, y = u.astype(np.float32), v.astype(np.float32)
     right, bottom = cam.width - 1.0, cam.height - 1.0
     weight = (feather(np.minimum(x, right - x), FEATHER_FRACTION * cam.width)
               * feather(np.minimum(y, bottom - y), FEATHER_FRACTION * cam.height))
-    reach_x, reach_y = EXTEND_FRACTION * cam.width, EXTEND_FRACTION * cam.height
-    near = ((weight == 0) & (x >= -reach_x) & (x <= right + reach_x)
-            & (y >= -reach_y) & (y <= bottom + reach_y))
-    weight[near] = FILL_WEIGHT
-    np.clip(x, 0.0, right, out=x)
-    np.clip(y, 0.0, bottom, out=y)
-    weight[z <= 0] = 0.0
+    weight[~seen] = 0.0
     return CameraSampling(x, y, weight, (0, 0, cam.width - 1, cam.height - 1))

@@ -23,6 +23,12 @@ from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, CameraSampling, project_r
 FOCAL_LENGTH_MM = 5.5  # the paper's eq. 2 converts Delta_i with this assumed focal length
 
 
+def is_dataset_rig(rig: Rig) -> bool:
+    """Whether the model is defined for ``rig``: six pinhole cameras with nominal FOVs, C4 in front."""
+    return (len(rig) == 6 and rig.front == REFERENCE_CAMERA_INDEX
+            and all(cam.model == "pinhole" and cam.nominal_fov_deg is not None for cam in rig))
+
+
 def euler_offsets(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(yaw, pitch, roll) offsets of each camera to the reference camera, radians, shape (6,) each.
 

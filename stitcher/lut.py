@@ -41,7 +41,7 @@ from stitcher.remap import (
 
 KERNELS = ("cv2", "numba")
 BUFFERED, BASE, DIRECT = range(3)  # where a segment's samples go (LookupTable.placement)
-TABLE_FORMAT = 3  # bump when the stored arrays or their meaning change: old cache files are ignored
+TABLE_FORMAT = 4  # bump when the stored arrays or their meaning change: old cache files are ignored
 COARSE_STEP = 8  # columns between the samples that locate each camera's footprint
 MEMORY_CACHE_SIZE = 2  # tables kept per process (~60 MB each at 600 x 9600)
 _NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "placement", "blend_columns",
@@ -51,10 +51,10 @@ _NPZ_ARRAYS = ("names", "sizes", "segments", "map1", "map2", "weights", "placeme
 
 @dataclass(frozen=True, eq=False)
 class LookupTable:
-    """Per-rig stitching table for one geometry; :meth:`stitch` turns six images into a panorama.
+    """Per-rig stitching table for one geometry; :meth:`stitch` turns the rig's images into a panorama.
 
     Attributes:
-        names: camera names, C1..C6 (for error messages); sizes: (6, 2) image width, height.
+        names: camera names in rig order (for error messages); sizes: (cameras, 2) image width, height.
         segments: (n, 6) int64 rows of camera, first row, first column, rows, columns, offset.
         map1, map2: flat cv2 fixed-point sampling maps of all segments' samples, what ``cv2.convertMaps``
             makes (CV_16SC2 (total, 2) int16 source x0, y0; CV_16UC1 (total,) uint16 1/32 pixel fraction
@@ -92,6 +92,25 @@ class LookupTable:
     def pano_size(self) -> tuple[int, int]:
         """(height, width) of the panorama in pixels."""
         return self.coverage.shape
+
+    @property
+    def seen_fraction(self) -> float:
+        """Fraction of panorama pixels at least one camera of the table sees (the rest are black)."""
+        return float(np.count_nonzero(self.coverage)) / self.coverage.size
+
+    def seen_by(self) -> np.ndarray:
+        """(cameras, H, W) bool: which camera sees (contributes to) each panorama pixel.
+
+        What ``onebev-show --coverage`` draws; ``coverage`` is its sum over cameras.
+        """
+        seen = np.zeros((len(self.names), *self.pano_size), dtype=bool)
+        for cam, row, col, height, width, offset in self.segments:
+            weights = self.weights[offset:offset + height * width].reshape(height, width)
+            seen[cam, row:row + height, col:col + width] |= weights > 0
+        entries = np.repeat(self.border_pixels, np.diff(self.border_starts))  # one per border entry
+        rows, cols = np.divmod(entries, self.pano_size[1])
+        seen[self.border_cameras, rows, cols] = True
+        return seen
 
     @property
     def samples(self) -> int:
@@ -136,7 +155,7 @@ class LookupTable:
 
     def stitch(self, images: Sequence[np.ndarray | None], kernel: str = "cv2", *,
                out: np.ndarray | None = None) -> np.ndarray:
-        """Six (H_i, W_i, 3) uint8 BGR images in C1..C6 order -> (H, W, 3) uint8 BGR panorama.
+        """The rig's (H_i, W_i, 3) uint8 BGR images in rig order (C1..C6) -> (H, W, 3) uint8 BGR panorama.
 
         ``kernel`` picks the implementation (identical output): ``cv2`` (remap straight into the
         panorama + numba blend of the shared columns, the faster on one thread) or ``numba`` (fused
@@ -178,7 +197,7 @@ class LookupTable:
         A camera the table does not sample gets a 1-pixel stand-in (never read) where its image is None.
         """
         if len(images) != len(self.names):
-            raise DataError(f"expected {len(self.names)} camera images (C1..C6), got {len(images)}")
+            raise DataError(f"expected {len(self.names)} camera images (one per camera of the rig), got {len(images)}")
         checked = []
         used = self.used_cameras
         for index, (name, (width, height), image) in enumerate(zip(self.names, self.sizes, images)):

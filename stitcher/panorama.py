@@ -74,18 +74,15 @@ class CameraSampling(NamedTuple):
     box: tuple[int, int, int, int]
 
 
-def project_rays(
+def homogeneous_rays(
     matrix: np.ndarray, offset: np.ndarray, height: int = PANO_HEIGHT, width: int = PANO_WIDTH,
     columns: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Apply ``h = matrix @ d + offset`` to the rays d of a panorama's pixels and dehomogenise.
+) -> list[np.ndarray]:
+    """``h = matrix @ d + offset`` for the rays d of a panorama's pixels: three (height, len(columns)) float32.
 
-    Every geometry here maps a ray to a camera pixel this way (a pinhole projection, possibly of a
-    point on a sphere around the rig centre). ``columns`` (0-based indices, default all) selects
-    the panorama columns evaluated. Returns (x, y, z) as (height, len(columns)) float32 with
-    x = h0 / h2, y = h1 / h2 and z = h2; where z <= 0 the ray points behind the image plane and x, y
-    are 0. Computed from the separable form d = (cos phi sin theta, cos phi cos theta, sin phi), so
-    no (height, width, 3) ray array is ever materialised.
+    ``columns`` (0-based indices, default all) selects the panorama columns evaluated. Computed from the
+    separable form d = (cos phi sin theta, cos phi cos theta, sin phi), so no (height, width, 3) ray array
+    is ever materialised.
     """
     matrix = np.asarray(matrix, dtype=np.float64)
     offset = np.asarray(offset, dtype=np.float64)
@@ -98,6 +95,21 @@ def project_rays(
         along = (row[0] * sin_theta + row[1] * cos_theta).astype(np.float32)[None, :]
         vertical = (row[2] * np.sin(phi) + shift).astype(np.float32)[:, None]
         h.append(cos_phi * along + vertical)
+    return h
+
+
+def project_rays(
+    matrix: np.ndarray, offset: np.ndarray, height: int = PANO_HEIGHT, width: int = PANO_WIDTH,
+    columns: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Apply ``h = matrix @ d + offset`` to the rays d of a panorama's pixels and dehomogenise.
+
+    Every pinhole geometry here maps a ray to a camera pixel this way (possibly of a point on a sphere
+    around the rig centre); see :func:`homogeneous_rays`. Returns (x, y, z) as (height, len(columns))
+    float32 with x = h0 / h2, y = h1 / h2 and z = h2; where z <= 0 the ray points behind the image
+    plane and x, y are 0.
+    """
+    h = homogeneous_rays(matrix, offset, height, width, columns)
     z = h[2]
     ahead = z > 0
     safe_z = np.where(ahead, z, np.float32(1))

@@ -1,4 +1,5 @@
-"""Pictures of the benchmarks: a frame preview, prediction beside ground truth, and the class-ratio chart.
+"""Pictures of the benchmarks: a frame preview, prediction beside ground truth, the class-ratio chart, and a
+rig's coverage (which camera sees each panorama pixel).
 
 Everything is drawn with matplotlib's object API (``Figure`` + Agg, never pyplot), so the library leaves
 the global backend alone and works without a display. Every picture has a fixed pixel size given by the
@@ -294,6 +295,54 @@ def learning_chart(dataset: str, classes: Sequence[str], evaluations: Sequence[d
     per_class.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     fig.suptitle(title, fontsize=12)
     fig.subplots_adjust(left=0.06, right=0.86, bottom=0.12, top=0.86, wspace=0.2)
+    save_png(fig, out_path)
+
+
+def coverage_size_px() -> tuple[int, int]:
+    """(width, height) in px of :func:`coverage_figure`'s picture."""
+    width = _MIN_WIDTH + _LEGEND_W
+    return width, _TITLE_H + (_MIN_WIDTH - 2 * _PAD) // _PANO_ASPECT * 2 + _PANO_TICKS_H + _PAD
+
+
+def coverage_image(seen_by: np.ndarray, colours: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: each pixel the mean colour of the cameras that see it (``seen_by``: (cameras,
+    H, W) bool; ``colours``: (cameras, 3) uint8 RGB), lightened where several do, black where none does."""
+    count = seen_by.sum(axis=0)
+    mean = np.tensordot(seen_by.astype(np.float32), colours.astype(np.float32), axes=(0, 0))
+    mean /= np.maximum(count, 1)[..., None]
+    overlap = (count > 1)[..., None]
+    return np.rint(np.where(overlap, mean + 0.45 * (255 - mean), mean)).astype(np.uint8)
+
+
+@_default_style
+def coverage_figure(seen_by: np.ndarray, names: Sequence[str], out_path: str | Path, *, title: str = "") -> None:
+    """Which camera(s) see each panorama pixel: one colour per camera, overlaps lighter, gaps black.
+
+    The legend gives each camera's share of the panorama; the title, after ``title``, the part any sees.
+    """
+    count = len(names)
+    colours = (np.array([matplotlib.colormaps["tab10" if count <= 10 else "tab20"](k)[:3] for k in range(count)])
+               * 255).round().astype(np.uint8)
+    width, height = coverage_size_px()
+    fig = Figure(figsize=(width / _DPI, height / _DPI), dpi=_DPI)
+    seen = seen_by.any(axis=0).mean()
+    overlap = (seen_by.sum(axis=0) > 1).mean()
+    heading = f"{title}: " if title else ""
+    fig.text(0.5, 1 - (_TITLE_H / 2) / height,
+             f"{heading}{100 * seen:.2f} % of the panorama seen, {100 * overlap:.2f} % by two or more cameras",
+             ha="center", va="center", fontsize=12)
+    pano_w = _MIN_WIDTH - 2 * _PAD
+    ax = fig.add_axes([_PAD / width, (_PANO_TICKS_H + _PAD) / height, pano_w / width,
+                       (height - _TITLE_H - _PANO_TICKS_H - _PAD) / height])
+    picture = cv2.resize(coverage_image(seen_by, colours), (pano_w, (pano_w // _PANO_ASPECT) * 2),
+                         interpolation=cv2.INTER_NEAREST)
+    _draw_panorama(ax, cv2.cvtColor(picture, cv2.COLOR_RGB2BGR), picture.shape[1::-1])
+    handles = [Patch(facecolor=colours[k] / 255, edgecolor="black", linewidth=0.5,
+                     label=f"{name} ({100 * seen_by[k].mean():.1f} %)") for k, name in enumerate(names)]
+    handles += [Patch(facecolor="white", edgecolor="black", linewidth=0.5, label="lighter: overlap"),
+                Patch(facecolor="black", edgecolor="black", linewidth=0.5, label="black: no camera")]
+    fig.legend(handles=handles, loc="upper left", fontsize=9, frameon=False,
+               bbox_to_anchor=((_MIN_WIDTH - _PAD + 10) / width, 1 - _TITLE_H / height))
     save_png(fig, out_path)
 
 

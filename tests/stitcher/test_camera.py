@@ -72,9 +72,43 @@ def test_degenerate_calibration_names_the_camera(changes, message):
         _camera(**changes)
 
 
-def test_rig_needs_six_cameras():
-    with pytest.raises(CalibrationError, match="6 cameras"):
-        Rig((_camera(),) * 5)
+def _named(count: int) -> tuple[Camera, ...]:
+    return tuple(_camera(name=f"CAM_{i}") for i in range(count))
+
+
+@pytest.mark.parametrize("count", [1, 13])
+def test_a_rig_has_2_to_12_cameras(count):
+    with pytest.raises(CalibrationError, match="2 to 12 cameras"):
+        Rig(_named(count), front=0)
+
+
+def test_a_rig_other_than_six_names_its_front_camera_and_six_default_to_c4():
+    with pytest.raises(CalibrationError, match="5 cameras needs a front camera"):
+        Rig(_named(5))
+    with pytest.raises(CalibrationError, match="front camera index 5"):
+        Rig(_named(5), front=5)
+    assert Rig(_named(6)).front == 3 and Rig(_named(7), front=6).front == 6
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(model="kannala"), "model 'kannala' is unknown"),
+    (dict(model="radtan", distortion=(0.1, 0.2, 0.0)), "3 coefficients, the radtan model takes 4 or 5 or 8"),
+    (dict(model="fisheye", distortion=(0.1,) * 5), "5 coefficients, the fisheye model takes 4"),
+    (dict(distortion=(0.1,)), "the pinhole model takes 0"),
+])
+def test_a_bad_lens_names_the_camera(changes, message):
+    with pytest.raises(CalibrationError, match=f"camera CAM_X: .*{message}"):
+        _camera(**changes)
+
+
+def test_the_lens_and_the_front_camera_enter_the_fingerprint_only_when_not_the_default():
+    six = Rig(_named(6))
+    assert Rig(_named(6), front=3).fingerprint() == six.fingerprint()
+    assert Rig(_named(6), front=2).fingerprint() != six.fingerprint()
+    fisheye = list(_named(6))
+    fisheye[0] = _camera(name="CAM_0", model="fisheye", distortion=(0.0,) * 4)
+    assert Rig(tuple(fisheye)).fingerprint() != six.fingerprint()
+    assert not Rig(tuple(fisheye)).matches(six)
 
 
 @given(st.integers(8, 4000), st.integers(8, 4000))

@@ -1,9 +1,10 @@
-"""The calibrated geometry: exact projection of a virtual sphere, feathered blending."""
+"""The calibrated geometry: exact projection of a virtual sphere, feathered blending, honest coverage."""
 
 from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 
 from stitcher import geometry_calibrated
 from stitcher.camera import Camera, Rig
+from stitcher.camera_subset import CameraSubset
 from stitcher.geometry import CalibratedGeometry, PaperGeometry
 from stitcher.geometry_calibrated import front_yaw, pixel_rays, projection
 from stitcher.lut import build_lookup_table
@@ -21,8 +23,10 @@ SMALL_IMAGE = (400, 225)
 SMALL_PANO = (150, 2400)  # a quarter of the real size in both directions
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+def psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> float:
+    """PSNR in dB of two images, over the pixels ``where`` is True (default all)."""
+    error = (a.astype(np.float64) - b.astype(np.float64)) ** 2
+    mse = np.mean(error if where is None else error[where])
     return float(10 * np.log10(255.0**2 / mse))
 
 
@@ -49,8 +53,9 @@ def test_sky_at_infinity_is_stitched_to_resampling_accuracy():
     images, ideal = sky_frame(rig, SMALL_PANO)
     calibrated = build_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=SMALL_PANO)
     paper = build_lookup_table(rig, PaperGeometry(), pano_size=SMALL_PANO)
-    got = psnr(calibrated.stitch(images), ideal)
-    baseline = psnr(paper.stitch(images), ideal)
+    seen = calibrated.coverage > 0  # the rig's thin gaps are black, not invented
+    got = psnr(calibrated.stitch(images), ideal, seen)
+    baseline = psnr(paper.stitch(images), ideal, seen)
     assert got >= 35.0
     assert got >= baseline + 10.0
 
@@ -79,19 +84,62 @@ def test_camera_pixel_to_sphere_point_and_back(index, u, v, radius):
     np.testing.assert_allclose(h[:2] / h[2], [u, v], atol=1e-6)
 
 
-def test_every_pixel_of_the_real_rig_is_covered():
-    for radius in (math.inf, geometry_calibrated.DEFAULT_SPHERE_RADIUS_M, 5.0):
-        table = build_lookup_table(nuscenes_rig(SMALL_IMAGE), CalibratedGeometry(radius), pano_size=SMALL_PANO)
-        assert table.coverage.min() >= 1, radius
+def independent_view(rig: Rig, index: int, radius: float, pano_size: tuple[int, int],
+                     margin: float) -> np.ndarray:
+    """(H, W) bool: where camera ``index`` sees each panorama ray's sphere point with ``margin`` px to spare.
+
+    Computed apart from the geometry: the sphere points in the ego frame projected by cv2.projectPoints,
+    in front of the camera and at least ``margin`` inside [0, W-1] x [0, H-1] (negative: that far outside).
+    """
+    cam = rig[index]
+    rays = ray_directions(*pano_size).reshape(-1, 3) @ panorama_to_ego(front_yaw(rig)).T
+    points = rays if math.isinf(radius) else rig.mean_translation + radius * rays
+    origin = np.zeros(3) if math.isinf(radius) else cam.translation
+    rvec, _ = cv2.Rodrigues(cam.rotation.T)
+    tvec = -cam.rotation.T @ origin
+    pixels, _ = cv2.projectPoints(points, rvec, tvec, cam.intrinsics, None)
+    u, v = pixels.reshape(-1, 2).T
+    ahead = (points - origin) @ cam.rotation[:, 2] > 0
+    inside = ((u >= margin) & (u <= cam.width - 1 - margin) & (v >= margin) & (v <= cam.height - 1 - margin))
+    return (ahead & inside).reshape(pano_size)
+
+
+@pytest.mark.parametrize("radius", [math.inf, 50.0, 5.0])
+def test_a_single_camera_paints_exactly_what_it_sees(radius):
+    """No pixel outside the kept camera's view is painted, none inside is black (no border smear)."""
+    rig = nuscenes_rig(SMALL_IMAGE)
+    for index, name in enumerate(rig.names):
+        table = build_lookup_table(rig, CalibratedGeometry(radius), pano_size=SMALL_PANO,
+                                   cameras=CameraSubset.parse(name, rig.names))
+        images = [np.full((cam.height, cam.width, 3), 200, np.uint8) for cam in rig]
+        painted = table.stitch(images).any(axis=-1)
+        assert np.array_equal(painted, table.coverage > 0)
+        assert painted[independent_view(rig, index, radius, SMALL_PANO, 1e-2)].all(), name
+        assert not painted[~independent_view(rig, index, radius, SMALL_PANO, -1e-2)].any(), name
+
+
+@pytest.mark.parametrize("radius", [math.inf, geometry_calibrated.DEFAULT_SPHERE_RADIUS_M, 5.0])
+def test_the_real_rigs_gaps_are_black_and_its_coverage_is_counted(radius):
+    rig = nuscenes_rig(SMALL_IMAGE)
+    table = build_lookup_table(rig, CalibratedGeometry(radius), pano_size=SMALL_PANO)
+    seen = np.zeros(SMALL_PANO, dtype=bool)
+    for index in range(len(rig)):
+        seen |= independent_view(rig, index, radius, SMALL_PANO, 1e-2)
+    assert (table.coverage > 0)[seen].all()
+    assert np.array_equal(table.seen_by().sum(axis=0), table.coverage)
+    assert table.seen_fraction == pytest.approx(seen.mean(), abs=1e-3)
+    assert table.seen_fraction > (0.999 if radius > 10 else 0.9)
+    images = [np.full((cam.height, cam.width, 3), 255, np.uint8) for cam in rig]
+    assert not table.stitch(images)[table.coverage == 0].any()
 
 
 @pytest.mark.parametrize("colour", [(0, 0, 0), (255, 255, 255), (37, 141, 230)])
-def test_constant_world_gives_a_constant_panorama(colour):
+def test_constant_world_gives_a_constant_panorama_where_seen(colour):
     rig = nuscenes_rig(SMALL_IMAGE)
     table = build_lookup_table(rig, CalibratedGeometry(), pano_size=SMALL_PANO)
     images = [np.full((cam.height, cam.width, 3), colour, dtype=np.uint8) for cam in rig]
     pano = table.stitch(images)
-    assert np.all(pano == np.array(colour, dtype=np.uint8))
+    assert np.all(pano[table.coverage > 0] == np.array(colour, dtype=np.uint8))
 
 
 def test_feather_is_smooth_positive_inside_and_zero_outside():
@@ -116,5 +164,5 @@ def test_roll_and_principal_point_are_honoured():
                      front.nominal_fov_deg)
     rig = Rig(tuple(cams))
     images, ideal = sky_frame(rig, SMALL_PANO)
-    pano = build_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=SMALL_PANO).stitch(images)
-    assert psnr(pano, ideal) >= 35.0
+    table = build_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=SMALL_PANO)
+    assert psnr(table.stitch(images), ideal, table.coverage > 0) >= 35.0

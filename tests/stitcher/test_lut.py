@@ -135,7 +135,8 @@ def test_weights_are_normalised_where_covered(rig, geometry):
         total[row0:row0 + h, col0:col0 + w] += table.weights[offset:offset + h * w].reshape(h, w)
     fast = total.ravel()
     fast[table.border_pixels] = lut.WEIGHT_ONE  # recomputed from their own entries
-    assert np.all(fast == lut.WEIGHT_ONE)
+    covered = table.coverage.ravel() > 0  # the calibrated geometry leaves the rig's thin gaps uncovered
+    assert np.all(fast[covered] == lut.WEIGHT_ONE) and np.all(fast[~covered] == 0)
     assert table.samples < 1.4 * height * width  # segments hold little besides covered pixels
 
 
