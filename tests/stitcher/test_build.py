@@ -1,11 +1,14 @@
-"""Build planning without pixels: shard cutting, --part selection, option validation; and the worker's
-reader / compute / writer threads on a source whose panoramas come encoded (nothing to stitch)."""
+"""Build planning without pixels: shard cutting, --part selection, option validation; the worker's
+reader / compute / writer threads on a source whose panoramas come encoded (nothing to stitch); and the
+manifest's per-rig coverage of a source that stitches."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given
@@ -14,10 +17,14 @@ from hypothesis import strategies as st
 from stitcher.build import BuildOptions, Part, plan_shards, prepare_build, run_build
 from stitcher.camera import Camera, Rig
 from stitcher.errors import OneBevError
+from stitcher.geometry import CalibratedGeometry
 from stitcher.inputs import read_bytes
-from stitcher.shards import ShardReader
+from stitcher.lut import build_lookup_table
+from stitcher.shards import ShardReader, read_manifest
 from stitcher.sources.base import DataSource, FrameRef
 from stitcher.sources.grids import NUSCENES_BEV
+from stitcher.synth.far_scene import far_scene
+from stitcher.synth.rigs import Mount, example_rig
 
 K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 25.0], [0.0, 0.0, 1.0]])
 RIG = Rig(tuple(Camera(f"C{i}", 100, 50, K, np.eye(3), np.zeros(3), 70.0) for i in range(1, 7)))
@@ -147,3 +154,38 @@ def test_a_frame_the_writer_thread_rejects_aborts_the_build_leaving_no_shard(tmp
     with pytest.raises(ValueError, match="bev values must be 0 or 1"):
         run_build(prepare_build(EncodedSource(encoded_files(tmp_path, 6), label), tmp_path / "out", options=options))
     assert not (tmp_path / "out" / "train").exists() or not any((tmp_path / "out" / "train").iterdir())
+
+
+class StitchedSource(EncodedSource):
+    """Frames stitched from camera images on disk, each frame with its own rig."""
+
+    def __init__(self, frames: list[tuple[Rig, list[Path]]]):
+        super().__init__([], label_of)
+        self.frames = frames
+
+    def plan(self, splits: Sequence[str], limit: int | None = None) -> dict[str, list[FrameRef]]:
+        return {"train": [FrameRef("train", f"frame-{i}", "scene-0", i, tuple(map(str, paths)), rig, i)
+                          for i, (rig, paths) in enumerate(self.frames)]}
+
+    def panorama(self, frame: FrameRef) -> None:
+        return None
+
+
+def test_the_manifest_records_each_rigs_seen_fraction(tmp_path) -> None:
+    geometry = CalibratedGeometry(math.inf)
+    rigs = [example_rig([Mount(f"cam{n}", 60.0 * n, 80, 60, fov) for n in range(6)], "cam0") for fov in (50.0, 70.0)]
+    frames = []
+    for r, rig in enumerate(rigs):
+        images, _ = far_scene(rig, (6, 96))
+        paths = [tmp_path / f"rig{r}-{name}.png" for name in rig.names]
+        for path, image in zip(paths, images):
+            cv2.imwrite(str(path), image)
+        frames.append((rig, paths))
+    options = BuildOptions(workers=1, geometry=geometry, codec="png", cache_dir=tmp_path / "cache")
+    run_build(prepare_build(StitchedSource(frames), tmp_path / "out", options=options))
+    recorded = read_manifest(tmp_path / "out")["source"]["rig_coverage"]
+    assert [entry["fingerprint"] for entry in recorded] == [rig.fingerprint() for rig in rigs]
+    fractions = [entry["seen_fraction"] for entry in recorded]
+    assert fractions == [round(build_lookup_table(rig, geometry).seen_fraction, 6) for rig in rigs]
+    # six 10-degree gaps (to a column at each of the 12 image edges), then none
+    assert fractions[0] == pytest.approx(50 / 60, abs=12 / 9600) and fractions[1] == 1.0
