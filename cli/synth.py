@@ -75,7 +75,7 @@ def main() -> None:
 @click.option("--synchronous", is_flag=True, help="Render every camera from the lidar's ego pose.")
 @_PREVIEW
 def nuscenes(out, seed, version, scenes, frames_per_scene, image_size, gt_pano, synchronous, preview) -> None:
-    """A nuScenes-format root (13 tables, map expansion, camera JPEGs, lidar)."""
+    """A nuScenes-format root (13 tables, map expansion, camera JPEGs, lidar); each scene in a district of its own."""
     from stitcher.synth.contact_sheet import nuscenes_contact_sheet
     from stitcher.synth.nuscenes import make_nuscenes
 

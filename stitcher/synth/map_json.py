@@ -1,12 +1,14 @@
-"""A world's map features as a nuScenes map expansion v1.3 JSON (spec/datasets.md section 1.3).
+"""A location's map features as a nuScenes map expansion v1.3 JSON (spec/datasets.md section 1.3).
 
-Every node is global metres in the ego_pose frame. Each polygon or line gets its own nodes (real
+The map of a location holds the features of all its worlds (one per district). Every node is global
+metres in the ego_pose frame. Each polygon or line gets its own nodes (real
 maps share some; the devkit does not care). Keys the devkit requires but the synthetic world does
 not model (traffic lights, lane connectors, arcline paths, connectivity) are present and empty.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from shapely.geometry import LineString, Polygon
@@ -54,13 +56,19 @@ class _MapTables:
         return [{"node_token": self._node(p.x, p.y), "segment_type": LANE_DIVIDER_SEGMENT_TYPE} for p in steps]
 
 
-def map_expansion(world: World, seed: int) -> dict[str, Any]:
-    """The map expansion JSON object of ``world`` (a dict ready for ``json.dump``)."""
-    tokens = Tokens(seed, f"map/{world.location}")
-    key_token = {f.key: tokens("record", f.key) for f in world.features}
+def map_expansion(location: str, worlds: Sequence[World], seed: int) -> dict[str, Any]:
+    """The map expansion JSON object of ``location`` holding ``worlds`` (a dict ready for ``json.dump``).
+
+    Feature keys must be unique across the worlds (districts prefix theirs).
+    """
+    tokens = Tokens(seed, f"map/{location}")
+    features = [f for world in worlds for f in world.features]
+    key_token = {f.key: tokens("record", f.key) for f in features}
+    if len(key_token) != len(features):
+        raise ValueError(f"map {location}: two worlds share a feature key")
     geo = _MapTables(tokens)
     layers: dict[str, list[dict[str, Any]]] = {name: [] for name in (*POLYGON_LAYERS, *LINE_LAYERS)}
-    for feature in world.features:
+    for feature in features:
         record: dict[str, Any] = {"token": key_token[feature.key]}
         geometry = feature.geometry
         if feature.layer == "drivable_area":
@@ -74,7 +82,8 @@ def map_expansion(world: World, seed: int) -> dict[str, Any]:
         record.update(feature.attributes)
         _complete(record, feature.layer, feature.borders, geo)
         layers[feature.layer].append(record)
-    xmin, ymin, xmax, ymax = world.bounds
+    bounds = [world.bounds for world in worlds]
+    xmax, ymax = max(b[2] for b in bounds), max(b[3] for b in bounds)
     return {
         "version": MAP_VERSION,
         "canvas_edge": [float(round(xmax + 100.0)), float(round(ymax + 100.0))],

@@ -7,9 +7,12 @@ Layout (what the devkit and the builder read):
 
 Scenes take their names from ``nuscenes.utils.splits`` so the version's splits select them; they
 alternate between locations, three scenes per log, and every log but the first carries a
-slightly perturbed rig. The ego drives the world's route at a constant speed; key frames are
-2 Hz; each camera fires at its real delay before the lidar and is rendered from the ego pose at
-its own timestamp (``synchronous=True`` renders every sensor from the lidar's pose instead).
+slightly perturbed rig. Every scene drives in a district of its own (``world.make_district``: its
+own road layout, far from the others in its location's map, which holds all of them), rendered
+from that district alone. The ego drives the district's route at a constant speed from the
+district's start; key frames are 2 Hz; each camera fires at its real delay before the lidar and is
+rendered from the ego pose at its own timestamp (``synchronous=True`` renders every sensor from
+the lidar's pose instead).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from stitcher.synth.map_json import map_expansion
 from stitcher.synth.render import Scene, render_camera, render_lidar, render_panorama
 from stitcher.synth.rig import LIDAR_CHANNEL, calibrated_sensor_records, perturbed_records
 from stitcher.synth.tokens import Tokens
-from stitcher.synth.world import LOCATIONS, Box, Pose, World, make_world
+from stitcher.synth.world import LOCATIONS, Box, Pose, World, make_district
 
 Progress = Callable[[int, int], None]
 
@@ -60,7 +63,7 @@ class _ScenePlan:
     location: str
     log: int
     slot: int  # the scene's place within its log
-    start_m: float  # distance along the route at the first key frame
+    district: int  # the scene's district among its location's
 
 
 @functools.lru_cache(maxsize=1)
@@ -105,21 +108,28 @@ def scene_names(version: str, scenes: int | None = None) -> list[str]:
     return list(train[: scenes - n_val]) + list(val[:n_val])
 
 
-def _plan(names: list[str], frames_per_scene: int, worlds: dict[str, World]) -> list[_ScenePlan]:
-    """Spread each location's scenes along its route, ``SCENES_PER_LOG`` consecutive scenes per log."""
+def _plan(names: list[str]) -> list[_ScenePlan]:
+    """Alternate the scenes between locations, one district each, ``SCENES_PER_LOG`` consecutive scenes per log."""
     locations = [DEFAULT_LOCATIONS[i % len(DEFAULT_LOCATIONS)] for i in range(len(names))]
-    span = (frames_per_scene - 1) * KEYFRAME_INTERVAL_US / 1e6 * SPEED_MPS
     plans, logs = [], {}
     for i, (name, location) in enumerate(zip(names, locations)):
-        mine = [j for j, loc in enumerate(locations) if loc == location]
-        rank = mine.index(i)
+        rank = locations[:i].count(location)
         log_key = (location, rank // SCENES_PER_LOG)
         logs.setdefault(log_key, len(logs))
-        # The first scene of a location starts between the car parks, just before the four-way junction.
-        lo, hi = 85.0, max(85.0, worlds[location].route.length - 40.0 - span)
-        start = lo + (hi - lo) * (rank / (len(mine) - 1) if len(mine) > 1 else 0.0)
-        plans.append(_ScenePlan(name, location, logs[log_key], rank % SCENES_PER_LOG, start))
+        plans.append(_ScenePlan(name, location, logs[log_key], rank % SCENES_PER_LOG, rank))
     return plans
+
+
+def _span_m(frames_per_scene: int) -> float:
+    """Metres the ego drives from a scene's first key frame to its last."""
+    return (frames_per_scene - 1) * KEYFRAME_INTERVAL_US / 1e6 * SPEED_MPS
+
+
+def scene_worlds(version: str = "v1.0-mini", scenes: int | None = None, frames_per_scene: int = 8,
+                 seed: int = 0) -> dict[str, World]:
+    """Each scene's district, by scene name, as ``make_nuscenes`` with the same arguments drives them."""
+    return {plan.name: make_district(plan.location, seed, plan.district, _span_m(frames_per_scene))
+            for plan in _plan(scene_names(version, scenes))}
 
 
 def _log_record(tokens: Tokens, index: int, location: str) -> tuple[dict[str, Any], int]:
@@ -207,7 +217,7 @@ class _Writer:
         annotations: dict[int, list[dict[str, Any]]] = {}
 
         def pose_at(timestamp: int) -> Pose:
-            return world.pose_at(plan.start_m + SPEED_MPS * (timestamp - first_us) / 1e6)
+            return world.pose_at(world.start_m + SPEED_MPS * (timestamp - first_us) / 1e6)
 
         for k, sample_token in enumerate(sample_tokens):
             lidar_us = first_us + k * KEYFRAME_INTERVAL_US
@@ -236,7 +246,7 @@ class _Writer:
         self._instances(plan.name, world, annotations)
         self.tables["scene"].append({
             "token": scene_token, "log_token": log["token"], "nbr_samples": frames, "name": plan.name,
-            "description": f"Synthetic drive in {plan.location}, from {plan.start_m:.0f} m along the main road",
+            "description": f"Synthetic drive in {plan.location}, district {plan.district}: {world.description}",
             "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1]})
 
     @staticmethod
@@ -332,11 +342,10 @@ def make_nuscenes(out_dir: str | Path, *, seed: int = 0, version: str = "v1.0-mi
         raise OneBevError(f"--frames-per-scene {frames_per_scene}: need at least one frame")
     if min(image_size) < 8:
         raise OneBevError(f"--image-size {image_size[0]}x{image_size[1]}: both sides must be at least 8 pixels")
-    names = scene_names(version, scenes)
+    plans = _plan(scene_names(version, scenes))
     out = Path(out_dir)
-    used = sorted({DEFAULT_LOCATIONS[i % len(DEFAULT_LOCATIONS)] for i in range(len(names))})
-    worlds = {location: make_world(location, seed) for location in used}
-    plans = _plan(names, frames_per_scene, worlds)
+    used = sorted({plan.location for plan in plans})
+    worlds = scene_worlds(version, scenes, frames_per_scene, seed)
     writer = _Writer(out, seed, tuple(image_size), None if gt_pano_dir is None else Path(gt_pano_dir), synchronous)
     total, done = len(plans) * frames_per_scene, 0
 
@@ -347,12 +356,11 @@ def make_nuscenes(out_dir: str | Path, *, seed: int = 0, version: str = "v1.0-mi
             progress(done, total)
 
     for location in used:
-        world = worlds[location]
-        caster = Scene(world)
-        for plan in plans:
-            if plan.location == location:
-                writer.scene(plan, frames_per_scene, world, caster, on_frame)
-        write_json(out / "maps" / "expansion" / f"{location}.json", map_expansion(world, seed))
+        mine = [plan for plan in plans if plan.location == location]
+        for plan in mine:
+            writer.scene(plan, frames_per_scene, worlds[plan.name], Scene(worlds[plan.name]), on_frame)
+        write_json(out / "maps" / "expansion" / f"{location}.json",
+                   map_expansion(location, [worlds[plan.name] for plan in mine], seed))
         map_token = writer.tokens("map", location)
         writer.tables["map"].append({
             "token": map_token, "log_tokens": [r["token"] for r in writer.tables["log"] if r["location"] == location],

@@ -1,4 +1,5 @@
-"""onebev-synth nuscenes: the real devkit reads it, masks sit where the world put them, images match the map."""
+"""onebev-synth nuscenes: the real devkit reads it, masks sit where each scene's district put them, images match
+the map."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
 from nuscenes.utils import splits
 from pyquaternion import Quaternion
+from shapely import affinity
 from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
 from shapely.ops import unary_union
 
@@ -31,14 +33,16 @@ from stitcher.synth import make_nuscenes
 from stitcher.synth.caster import MAX_DISTANCE_M
 from stitcher.synth.contact_sheet import (MARKER_RADIUS, SURROUND_ORDER, compose, nuscenes_contact_sheet,
                                           write_contact_sheet)
-from stitcher.synth.nuscenes import scene_names
+from stitcher.synth.nuscenes import scene_names, scene_worlds
 from stitcher.synth.raster import ASPHALT, GRASS, GROUND_COLOURS
 from stitcher.synth.render import Scene, camera_rays, cast_rays, render_camera, render_rays
 from stitcher.synth.rig import nuscenes_rig
 from stitcher.synth.world import Box, Pose, World, make_world
 
-SEED = 3
+# A seed whose two districts hold every map layer near the route, a car park with a hole and a crossing ahead.
+SEED = 9
 SIZE = (160, 90)
+ROOT = dict(seed=SEED, scenes=2, frames_per_scene=5)  # scene-0061 (singapore-onenorth), scene-0103 (boston-seaport)
 ALL_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway", "stop_line",
               "carpark_area", "road_divider", "lane_divider")
 POLYGON_LAYERS = ALL_LAYERS[:8]
@@ -48,13 +52,27 @@ PATCH_M, CANVAS = 100.0, 200
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth-nuscenes")
-    make_nuscenes(out, seed=SEED, scenes=2, frames_per_scene=5, image_size=SIZE)
+    make_nuscenes(out, image_size=SIZE, **ROOT)
     return out
 
 
 @pytest.fixture(scope="module")
 def nusc(root) -> NuScenes:
     return NuScenes("v1.0-mini", str(root), verbose=False)
+
+
+@pytest.fixture(scope="module")
+def worlds() -> dict[str, World]:
+    """The root's districts by scene name, as make_nuscenes drives them."""
+    return scene_worlds("v1.0-mini", ROOT["scenes"], ROOT["frames_per_scene"], SEED)
+
+
+def _scene_name(nusc: NuScenes, sample: dict) -> str:
+    return nusc.get("scene", sample["scene_token"])["name"]
+
+
+def _location(nusc: NuScenes, sample: dict) -> str:
+    return nusc.get("log", nusc.get("scene", sample["scene_token"])["log_token"])["location"]
 
 
 def _lidar_global(nusc: NuScenes, sample: dict) -> np.ndarray:
@@ -106,16 +124,15 @@ def test_devkit_loads_every_table_with_linked_records(root, nusc):
     assert len(rigs) > 7
 
 
-def test_parked_cars_and_walkers_are_annotated_boxes_of_the_world(nusc):
-    """Each annotation is a world box of its kind (real schema), a pedestrian stands on a walkway."""
-    worlds = {loc: make_world(loc, SEED) for loc in {log["location"] for log in nusc.log}}
-    walkways = {loc: unary_union([f.geometry for f in w.layer("walkway")]) for loc, w in worlds.items()}
+def test_parked_cars_and_walkers_are_annotated_boxes_of_their_scenes_district(nusc, worlds):
+    """Each annotation is a box of its kind in its scene's district (real schema); a pedestrian stands on a
+    walkway."""
+    walkways = {name: world.union("walkway") for name, world in worlds.items()}
     seen = set()
     for record in nusc.sample_annotation:
-        location = nusc.get("log", nusc.get("scene", nusc.get("sample", record["sample_token"])["scene_token"])
-                            ["log_token"])["location"]
+        scene = _scene_name(nusc, nusc.get("sample", record["sample_token"]))
         kind = {"vehicle.car": "vehicle", "human.pedestrian.adult": "pedestrian"}[record["category_name"]]
-        matches = [b for b in worlds[location].boxes if b.kind == kind
+        matches = [b for b in worlds[scene].boxes if b.kind == kind
                    and math.hypot(b.x - record["translation"][0], b.y - record["translation"][1]) < 1e-6]
         assert len(matches) == 1
         thing = matches[0]
@@ -125,46 +142,49 @@ def test_parked_cars_and_walkers_are_annotated_boxes_of_the_world(nusc):
         attribute = nusc.get("attribute", record["attribute_tokens"][0])["name"]
         assert attribute == {"vehicle": "vehicle.parked", "pedestrian": "pedestrian.standing"}[kind]
         if kind == "pedestrian":
-            assert walkways[location].contains(Point(thing.x, thing.y))
+            assert walkways[scene].contains(Point(thing.x, thing.y))
         seen.add(kind)
     assert seen == {"vehicle", "pedestrian"}
-    # Walkers come from a random stream of their own: the world without them is the world of before.
+    # Walkers are drawn last, from a random stream of their own (test_world.py).
     for world in worlds.values():
-        assert sum(b.kind == "pedestrian" for b in world.boxes) >= 10
-        assert all(b.kind == "pedestrian" for b in world.boxes[-sum(b.kind == "pedestrian" for b in world.boxes):])
+        walkers = sum(b.kind == "pedestrian" for b in world.boxes)
+        assert walkers >= 1 and all(b.kind == "pedestrian" for b in world.boxes[-walkers:])
 
 
-def test_map_masks_for_all_layers_show_every_class_near_the_route(root, nusc):
-    present_frames = 0
+def test_map_masks_show_each_layer_where_the_scenes_district_has_it(root, nusc, worlds):
+    """A layer's mask of a frame's patch is set where the district holds 1 m^2 (lines: 2 m) of it well inside the
+    patch and empty where it holds none of it (so no other district reaches the patch); every layer shows up."""
     maps = {loc: NuScenesMap(str(root), loc) for loc in {log["location"] for log in nusc.log}}
-    multiline_crashes = 0
+    shown = dict.fromkeys(ALL_LAYERS, 0)
     for sample in nusc.sample:
-        location = nusc.get("log", nusc.get("scene", sample["scene_token"])["log_token"])["location"]
+        world = worlds[_scene_name(nusc, sample)]
         centre = _lidar_global(nusc, sample)[:2, 3]
-        patch = (centre[0], centre[1], PATCH_M, PATCH_M)
-        polygons = maps[location].get_map_mask(patch, 0.0, list(POLYGON_LAYERS), (CANVAS, CANVAS))
+        patch_box = (centre[0], centre[1], PATCH_M, PATCH_M)
+        polygons = maps[_location(nusc, sample)].get_map_mask(patch_box, 0.0, list(POLYGON_LAYERS), (CANVAS, CANVAS))
         assert polygons.shape == (8, CANVAS, CANVAS) and polygons.dtype == np.uint8
+        masks = dict(zip(POLYGON_LAYERS, polygons))
         try:  # devkit 1.2.0 crashes on a divider that leaves and re-enters the patch (DESIGN.md section 1)
-            lines = maps[location].get_map_mask(patch, 0.0, ["road_divider", "lane_divider"], (CANVAS, CANVAS))
+            masks.update(zip(ALL_LAYERS[8:], maps[_location(nusc, sample)].get_map_mask(
+                patch_box, 0.0, list(ALL_LAYERS[8:]), (CANVAS, CANVAS))))
         except TypeError as error:
             assert "MultiLineString" in str(error)
-            multiline_crashes += 1
-            continue
-        counts = dict(zip(ALL_LAYERS, np.concatenate([polygons, lines]).sum(axis=(1, 2))))
-        if all(counts[layer] >= 2 for layer in ("drivable_area", "ped_crossing", "walkway", "stop_line",
-                                                 "carpark_area")) and counts["road_divider"] + counts["lane_divider"]:
-            present_frames += 1
-    assert present_frames >= (len(nusc.sample) - multiline_crashes) / 2
+        patch = box(*(centre - PATCH_M / 2), *(centre + PATCH_M / 2))
+        for layer, mask in masks.items():
+            geometry = world.union(layer)
+            inside = geometry.intersection(patch.buffer(-1.0))
+            if (inside.area >= 1.0) if layer in POLYGON_LAYERS else (inside.length >= 2.0):
+                assert mask.sum() >= 2, layer
+                shown[layer] += 1
+            elif geometry.intersection(patch.buffer(1.0)).is_empty:
+                assert mask.sum() == 0, layer
+    assert all(shown.values()), shown
 
 
-def test_masks_are_where_the_world_put_them(root, nusc):
+def test_masks_are_where_the_world_put_them(root, nusc, worlds):
     checked = {"walkway": 0, "ped_crossing": 0, "carpark_hole": 0, "driveway": 0, "crossing_ahead": 0}
-    locations = {log["location"] for log in nusc.log}
-    worlds = {loc: make_world(loc, SEED) for loc in locations}
-    maps = {loc: NuScenesMap(str(root), loc) for loc in locations}
+    maps = {loc: NuScenesMap(str(root), loc) for loc in {log["location"] for log in nusc.log}}
     for sample in nusc.sample:
-        location = nusc.get("log", nusc.get("scene", sample["scene_token"])["log_token"])["location"]
-        world = worlds[location]
+        location, world = _location(nusc, sample), worlds[_scene_name(nusc, sample)]
         lidar = _lidar_global(nusc, sample)
         centre, heading = lidar[:2, 3], lidar[:2, 1]  # nuScenes lidar y points forward
         layers = ["drivable_area", "road_segment", "lane", "ped_crossing", "walkway", "carpark_area"]
@@ -198,10 +218,12 @@ def test_masks_are_where_the_world_put_them(root, nusc):
     assert all(count > 0 for count in checked.values()), checked
 
 
-def test_a_camera_pixel_whose_ray_hits_the_road_shows_road_colour(root, nusc):
+def test_a_camera_pixel_whose_ray_hits_the_road_shows_road_colour(root, nusc, worlds):
     sample = nusc.sample[2]
-    world = make_world(nusc.get("log", nusc.get("scene", sample["scene_token"])["log_token"])["location"], SEED)
+    world = worlds[_scene_name(nusc, sample)]
     scene = Scene(world)
+    # A ray that meets the ground at a box's foot hits the box's wall at the ground's distance: leave those out.
+    feet = unary_union([b.footprint() for b in world.boxes]).buffer(0.5)
     checked = {ASPHALT: 0, GRASS: 0}
     for channel in ("CAM_FRONT", "CAM_BACK_LEFT", "CAM_FRONT_RIGHT"):
         sd = nusc.get("sample_data", sample["data"][channel])
@@ -215,7 +237,7 @@ def test_a_camera_pixel_whose_ray_hits_the_road_shows_road_colour(root, nusc):
         ground = origin[0, :2] + t[:, None] * rays[:, :2]
         distance = t * np.linalg.norm(rays, axis=1)  # metres to the ground along the ray
         unoccluded = (rays[:, 2] < 0) & np.isclose(cast_rays(scene, origin, rays).depth, distance, rtol=1e-4)
-        unoccluded &= distance < 25.0
+        unoccluded &= (distance < 25.0) & ~shapely.contains_xy(feet, ground[:, 0], ground[:, 1])
         raster = scene.ground
         for cls in checked:
             # The 3 x 3 neighbourhood on the ground must be the class too (JPEG blurs edges).
@@ -251,12 +273,12 @@ def test_contact_sheet_refuses_cameras_of_different_sizes():
         compose(images, NUSCENES_CAMERAS, np.zeros((4, 4, 3), np.uint8), [], "title", "map")
 
 
-def test_contact_sheet_map_shows_the_world_around_the_lidar_forward_up(root, nusc):
+def test_contact_sheet_map_shows_the_world_around_the_lidar_forward_up(root, nusc, worlds):
     sheet, layout = nuscenes_contact_sheet(root, "v1.0-mini", tile_width=SIZE[0])
     top, left, side, _ = layout.map_box
     panel = sheet[top:top + side, left:left + side].astype(int)
     sample = nusc.get("sample", nusc.scene[0]["first_sample_token"])
-    world = make_world(nusc.get("log", nusc.scene[0]["log_token"])["location"], SEED)
+    world = worlds[nusc.scene[0]["name"]]
     lidar = _lidar_global(nusc, sample)
     # Panel pixel centres in global metres: rows run backwards, columns to the right. The patch turns
     # with the yaw of the lidar x axis (the vehicle's right); forward is that axis turned left by 90 degrees.
@@ -300,12 +322,14 @@ def test_same_seed_gives_byte_identical_files(tmp_path):
     assert len(a) == len(c) and a != c  # another seed: another world and other tokens
 
 
-def test_world_holds_a_divider_that_leaves_and_reenters_a_patch():
+def test_template_town_holds_a_divider_that_leaves_and_reenters_a_patch():
+    """Its U-shaped main road: a lane divider clipped by a 100 m patch turned with the ego is two lines."""
     world = make_world("singapore-onenorth", 0)
     found = False
     for distance in np.arange(0.0, world.route.length, 10.0):
         pose = world.pose_at(float(distance))
-        patch = box(pose.x - 50, pose.y - 50, pose.x + 50, pose.y + 50)
+        patch = affinity.rotate(box(pose.x - 50, pose.y - 50, pose.x + 50, pose.y + 50), pose.yaw,
+                                origin=(pose.x, pose.y), use_radians=True)
         found |= any(isinstance(f.geometry.intersection(patch), MultiLineString) for f in world.layer("lane_divider"))
     assert found
 
