@@ -37,7 +37,7 @@ from stitcher.lut import LookupTable
 from stitcher.panorama import column_azimuth
 from stitcher.procedural_shards import write_procedural_shards
 from stitcher.remap import SUBPIXEL, WEIGHT_ONE
-from stitcher.shards import ShardWriter, make_manifest, shard_relpath, write_manifest
+from stitcher.shards import ShardWriter, make_manifest, manifest_shards, read_manifest, shard_relpath, write_manifest
 from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.synth import make_nuscenes
 
@@ -370,3 +370,36 @@ def remount(path: Path, options: str) -> None:
 def temporaries(out: Path) -> list[Path]:
     """Leftovers of unfinished atomic writes (stitcher.atomic's naming) anywhere under ``out``."""
     return [p for p in out.rglob(".*.tmp-*") if p.is_file()]
+
+
+def shrunk_copy(data_dir: Path, split: str, out: Path, size: tuple[int, int],
+                copies: dict[str, int]) -> Path:
+    """A shard set in ``out`` holding the frames of ``split`` of ``data_dir`` with their panoramas resized to
+    ``size`` (H, W, lossless PNG) and their labels as stored: ``copies[name]`` copies of every frame in split
+    ``name``. The model resizes any panorama to its input, so a run on it sees what it would see on the
+    stored frames, without decoding 600x9600 JPEGs every step."""
+    manifest = read_manifest(data_dir)
+    frames = []
+    for path in manifest_shards(manifest, data_dir, split):
+        with h5py.File(path, "r") as h5:
+            for pano, bev, frame_id, scene in zip(h5["pano"], h5["bev"], h5["frame_id"].asstr(), h5["scene"].asstr()):
+                image = cv2.imdecode(np.frombuffer(pano.tobytes(), np.uint8), cv2.IMREAD_COLOR)
+                small = cv2.resize(image, size[::-1], interpolation=cv2.INTER_AREA)
+                frames.append((cv2.imencode(".png", small)[1].tobytes(), bev, frame_id, scene))
+    splits = {}
+    for name, count in copies.items():
+        rel = shard_relpath(name, 0)
+        with ShardWriter(out / rel, dataset=manifest["dataset"], split=name, classes=manifest["classes"],
+                         bev_size=tuple(manifest["bev"]["size"])) as writer:
+            for copy in range(count):
+                for k, (pano, bev, frame_id, scene) in enumerate(frames):
+                    writer.append(pano=pano, bev=bev, frame_id=f"{frame_id}-{copy}", scene=scene, timestamp=k)
+            sha256 = writer.commit()
+        splits[name] = {"frames": count * len(frames), "scenes": len({f[3] for f in frames}),
+                        "shards": [{"file": rel, "frames": count * len(frames), "sha256": sha256}]}
+    write_manifest(out, make_manifest(
+        dataset=manifest["dataset"], classes=manifest["classes"], splits=splits, skipped=[],
+        source={"shrunk_from": str(data_dir), "split": split},
+        panorama={**manifest["panorama"], "height": size[0], "width": size[1], "codec": "png"},
+        bev=manifest["bev"]))
+    return out

@@ -1,14 +1,28 @@
-"""Training behaviour of the small preset: a real forward/backward/AdamW loop on a fixed (2, 3, 64, 1024) batch."""
+"""Training behaviour of the small preset: a real forward/backward/AdamW loop on a fixed (2, 3, 64, 1024) batch,
+and the overfit check: ``train`` on two real frames of the synthetic world must map what the panoramas show."""
 
 from __future__ import annotations
 
 import resource
+from pathlib import Path
 
+import cv2
+import h5py
 import numba
+import numpy as np
 import pytest
 import torch
 
 from onebev_model import build_model
+from onebev_model.checkpointing import load_checkpoint, rebuild_model
+from onebev_model.metrics import BevIoU
+from onebev_model.training import train
+from onebev_model.training_config import resolve
+from stitcher.build import BuildOptions, prepare_build, run_build
+from stitcher.sources.nuscenes import NuScenesSource
+from stitcher.sources.nuscenes_objects import ObjectLabels
+from stitcher.synth import make_nuscenes
+from tests.support import shrunk_copy
 
 BATCH_SHAPE = (2, 3, 64, 1024)
 
@@ -113,3 +127,68 @@ def test_tensorboard_that_cannot_open_is_a_one_line_warning(tmp_path, monkeypatc
         assert open_tensorboard(tmp_path) is None
     assert [str(w.message) for w in warned] == [
         "TensorBoard logging is off: TypeError: Descriptors cannot be created directly."]
+
+
+OVERFIT_INPUT = (48, 768)
+AREA_CLASSES = ("drivable_area", "ped_crossing", "walkway", "carpark_area")
+OVERFIT_RUN = {
+    # 2 frames x 8 copies, batch 2: 8 steps an epoch, 480 in all; the mirror augmentation doubles the views, so
+    # a network that ignores its image, or labels that do not follow the mirror, cannot fit them.
+    "epochs": "60", "warmup_epochs": "1", "cosine_epochs": "59", "lr": "5e-3", "batch_size": "2",
+    "mirror_augment": "true", "input_size": f"{OVERFIT_INPUT[0]}x{OVERFIT_INPUT[1]}", "num_workers": "0",
+    "train_split": "train", "val_split": "val", "eval_every": "0",
+}
+
+
+@pytest.fixture(scope="module")
+def two_frames(tmp_path_factory) -> Path:
+    """The first key frames of two scenes of the synthetic world (two locations), with their vehicles and
+    pedestrians, built by the real builder and shrunk to the network input: 8 copies in ``train``, 1 in
+    ``val`` (the same frames, scored unaugmented)."""
+    work = tmp_path_factory.mktemp("overfit")
+    make_nuscenes(work / "root", version="v1.0-mini", scenes=3, frames_per_scene=1, image_size=(400, 225))
+    source = NuScenesSource(work / "root", "v1.0-mini", objects=ObjectLabels())
+    assert run_build(prepare_build(source, work / "built", options=BuildOptions(workers=1),
+                                   splits=["mini_train"])).manifest_written
+    return shrunk_copy(work / "built", "mini_train", work / "small", OVERFIT_INPUT, {"train": 8, "val": 1})
+
+
+def oracle_views(data_dir: Path, split: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every frame of ``split`` and its mirror image, read without the training pipeline: (2N, 3, H, W) float RGB
+    on the 0..255 scale and (2N, C, X, Y) labels. h5py reads the shard, OpenCV decodes the panorama, and the
+    mirror follows the documented frame (docs/panorama.md): column k looks at azimuth (k - W/2 - 0.5) / W * 360
+    degrees, so azimuth -theta is column W + 1 - k (mod W), and the label's x (axis i) changes sign."""
+    images, labels = [], []
+    with h5py.File(data_dir / split / "shard-00000.h5", "r") as h5:
+        for pano, bev in zip(h5["pano"], h5["bev"]):
+            rgb = cv2.imdecode(np.frombuffer(pano.tobytes(), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+            width = rgb.shape[1]
+            mirrored = rgb[:, (width + 1 - np.arange(width)) % width]
+            images += [rgb, mirrored]
+            labels += [bev, bev[:, ::-1, :]]
+    return (torch.from_numpy(np.stack(images).transpose(0, 3, 1, 2).copy()).float(),
+            torch.from_numpy(np.stack(labels).copy()).float())
+
+
+@pytest.mark.slow
+def test_overfit_two_frames_maps_what_they_show(two_frames, tmp_path):
+    """Two frames, 480 steps (about a minute on 2 quiet cores): on both frames and their mirror images, read and
+    mirrored independently of the training pipeline, every area class present is mapped at IoU >= 0.85 and
+    vehicles far above the prior. It fails on a broken loss, labels misaligned with the panorama or the mirror,
+    a wrong class order and a view transformation that ignores its input (each planted once, see the closing
+    note of issue 25); dividers, stop lines and walkers are thinner than the tiny grid's 2 m cells."""
+    torch.manual_seed(0)
+    train(two_frames, tmp_path / "run", resolve("tiny", OVERFIT_RUN), device="cpu")
+    saved = load_checkpoint(tmp_path / "run" / "last.pt")
+    classes = list(saved["classes"])
+    images, truth = oracle_views(two_frames, "val")
+    model, prior = BevIoU(len(classes)), BevIoU(len(classes))
+    network = rebuild_model(saved).eval()
+    with torch.no_grad():
+        model.update(torch.sigmoid(network(images)), truth)
+    prior.update(saved["label_prior"].expand_as(truth), truth)
+    scores, baseline = model.summary(classes), prior.summary(classes)
+    present = [c for c in AREA_CLASSES if truth[:, classes.index(c)].any()]
+    assert len(present) >= 3, present
+    assert {c: round(scores["iou@max"][c], 3) for c in present if scores["iou@max"][c] < 0.85} == {}
+    assert scores["iou@max"]["vehicle"] >= baseline["iou@max"]["vehicle"] + 0.15, (scores, baseline)
