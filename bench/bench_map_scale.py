@@ -199,7 +199,7 @@ def worker(root: Path, shape: CityShape, frames: int) -> dict:
 def geos_clips_ms(rasterizers: list, poses: list[np.ndarray]) -> float:
     """CPU ms per frame of the GEOS work no exact label can skip: the devkit's two clips (to the patch, then,
     turned into its frame, to the local patch) of every record the rasterizer must clip, in one call each. It
-    calls the rasterizer's private ``_nearby`` to pick the same records: a bench may."""
+    picks the same records as the rasterizer, through its ``nearby``."""
     import shapely
 
     from stitcher.sources.map_patch import PatchFrame, to_patch_frame
@@ -208,7 +208,7 @@ def geos_clips_ms(rasterizers: list, poses: list[np.ndarray]) -> float:
     cpu = time.process_time()
     for rasterizer, pose in zip(rasterizers, poses):
         frame = PatchFrame.of(*lidar_patch(pose), rasterizer.canvas)
-        _, geoms, polygonal, unclipped = rasterizer._nearby(frame)
+        _, geoms, polygonal, unclipped = rasterizer.nearby(frame)
         crossing = frame.split(shapely.bounds(geoms), unclipped)[1]
         to_patch_frame(geoms[crossing], frame, polygonal[crossing])
     return (time.process_time() - cpu) / len(poses) * 1e3

@@ -494,6 +494,12 @@ _memory: OrderedDict[tuple, LookupTable] = OrderedDict()
 _memory_lock = threading.Lock()
 
 
+def clear_memory_cache() -> None:
+    """Forget the tables this process holds in memory (the disk cache stays), e.g. to time a cold load."""
+    with _memory_lock:
+        _memory.clear()
+
+
 def default_cache_dir() -> Path:
     """``$ONEBEV_CACHE_DIR`` if set, else ``~/.cache/onebev/tables``."""
     env = os.environ.get("ONEBEV_CACHE_DIR")

@@ -222,7 +222,7 @@ class MapRasterizer:
         devkit draws them in; only the pieces crossing the patch edge are clipped (module ``map_patch``).
         """
         layers = list(self._layers.values())
-        picked, geoms, polygonal, unclipped = self._nearby(frame)
+        picked, geoms, polygonal, unclipped = self.nearby(frame)
         first_piece = np.cumsum([0, *(len(indices) for indices in picked)])
         inside, crossing = frame.split(shapely.bounds(geoms), unclipped)
         pieces = np.arange(len(geoms))
@@ -240,7 +240,7 @@ class MapRasterizer:
             runs[layer.is_polygon].draw(masks[layer.layer], first_piece[k:k + 2], layer.is_polygon)
         return masks
 
-    def _nearby(self, frame: PatchFrame) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    def nearby(self, frame: PatchFrame) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
         """The records of every layer whose box meets the patch, layer after layer in record order: each
         layer's record indices, then over all of them the geometries, whether each is a polygon, and whether
         clipping leaves it unchanged (``_LayerIndex.unclipped``)."""

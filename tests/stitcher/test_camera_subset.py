@@ -77,13 +77,13 @@ def test_a_subset_table_reads_only_kept_cameras_and_leaves_the_rest_black(rig, i
 
 
 def test_a_subset_has_its_own_cache_file(rig, images, tmp_path) -> None:
-    lut._memory.clear()
+    lut.clear_memory_cache()
     subset = CameraSubset.parse(FIVE, NUSCENES_CAMERAS)
     full = lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=tmp_path)
     table = lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=tmp_path, cameras=subset)
     assert table is not full and len(list(tmp_path.glob("*.npz"))) == 2
     assert [p.name for p in tmp_path.glob("*-cams01345-*.npz")]
-    lut._memory.clear()
+    lut.clear_memory_cache()
     again = lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=tmp_path, cameras=subset)
     assert np.array_equal(again.coverage, table.coverage)
-    lut._memory.clear()
+    lut.clear_memory_cache()

@@ -35,9 +35,9 @@ def images(rig) -> list[np.ndarray]:
 
 @pytest.fixture(autouse=True)
 def empty_memory_cache():
-    lut._memory.clear()
+    lut.clear_memory_cache()
     yield
-    lut._memory.clear()
+    lut.clear_memory_cache()
 
 
 GEOMETRIES = [PaperGeometry(), CalibratedGeometry(), CalibratedGeometry(math.inf)]
@@ -146,7 +146,7 @@ def test_disk_cache_round_trip_and_memory_cache(rig, images, tmp_path):
                                 cache_dir=tmp_path) is first
     files = list(tmp_path.iterdir())
     assert len(files) == 1 and files[0].suffix == ".npz"  # no temporary left behind
-    lut._memory.clear()
+    lut.clear_memory_cache()
     loaded = lut.get_lookup_table(rig, CalibratedGeometry(math.inf), pano_size=PANO, cache_dir=tmp_path)
     assert loaded is not first
     assert np.array_equal(loaded.stitch(images), first.stitch(images))
@@ -167,7 +167,7 @@ def test_corrupt_cache_file_is_rebuilt(rig, images, tmp_path):
     table = lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=tmp_path)
     (path,) = tmp_path.iterdir()
     path.write_bytes(path.read_bytes()[:1000])  # a truncated file, as a killed writer would leave
-    lut._memory.clear()
+    lut.clear_memory_cache()
     rebuilt = lut.get_lookup_table(rig, PaperGeometry(), pano_size=PANO, cache_dir=tmp_path)
     assert np.array_equal(rebuilt.stitch(images), table.stitch(images))
     assert lut.load_table(path) is not None  # replaced by a good file
