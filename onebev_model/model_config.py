@@ -80,7 +80,8 @@ class ModelConfig:
     ``pillars`` at each cell's vertical pillar projected into the panorama, then corrected by learning
     (:mod:`onebev_model.pillar_anchors`)."""
     bev_range_m: float = 50.0
-    """Half the BEV grid's side in metres (the ``pillars`` geometry): 50 nuScenes-360, 48 DeepAccident-360."""
+    """Half the BEV grid's side in metres (the ``pillars`` geometry): 50 nuScenes-360, 48 DeepAccident-360;
+    training sets it from the data's manifest."""
     camera_height_m: float = 1.55
     """Height of the panorama's centre above the ground in metres (the ``pillars`` geometry)."""
     mvt_layers: int = 4

@@ -320,7 +320,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
     # ---- data: the manifest fixes classes and label size; HDF5 files open in the workers
     manifest = read_manifest(data_dir)
     classes = list(manifest["classes"])
-    cfg = cfg.for_classes(len(classes))
+    cfg = cfg.for_classes(len(classes)).for_grid(manifest["bev"]["range_m"])
     input_size = cfg.model.input_size
     augment = {"shift_augment": cfg.shift_augment, "mirror_augment": cfg.mirror_augment, "seed": cfg.seed}
     train_set = ShardDataset.from_manifest(data_dir, cfg.train_split, input_size, **augment)

@@ -137,6 +137,17 @@ class TrainConfig:
         """This run with a network predicting ``num_classes`` classes (the data set decides them)."""
         return dataclasses.replace(self, model=dataclasses.replace(self.model, num_classes=num_classes))
 
+    def for_grid(self, range_m: typing.Sequence[float]) -> TrainConfig:
+        """This run with the pillar geometry on the data set's BEV grid (``[xmin, xmax, ymin, ymax]`` metres,
+        centred on the ego and square, as both benchmarks' are); learned reference points need no grid."""
+        xmin, xmax, ymin, ymax = (float(v) for v in range_m)
+        if self.model.reference_points != "pillars":
+            return self
+        if not xmax == -xmin == ymax == -ymin > 0:
+            raise OneBevError(f"reference-points pillars needs a square BEV grid centred on the ego, the data's "
+                              f"range is {list(range_m)} m")
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, bev_range_m=xmax))
+
 
 def _upgrade_v01(values: dict[str, typing.Any], model: dict[str, typing.Any] | None) -> dict[str, typing.Any]:
     """A version 0.1 training record in the current layout (see :meth:`TrainConfig.from_dict`)."""

@@ -100,3 +100,12 @@ def test_paper_presets_keep_the_global_batch_of_8_whatever_the_gpu_count():
 def test_accumulation_recovers_the_global_batch(batch, world, accum):
     cfg = resolve("tiny", {"batch_size": str(batch), "global_batch": str(batch * world * accum)})
     assert cfg.accumulation(world) == accum
+
+
+def test_the_pillar_geometry_follows_the_data_grid():
+    cfg = resolve("tiny")
+    assert cfg.for_grid([-48.0, 48.0, -48.0, 48.0]).model.bev_range_m == 48.0
+    learned = resolve("tiny", {"reference_points": "learned"})
+    assert learned.for_grid([-30, 40, 0, 10]) == learned  # no geometry to follow
+    with pytest.raises(OneBevError, match="square BEV grid centred"):
+        cfg.for_grid([-30, 40, 0, 10])
