@@ -36,7 +36,7 @@ demo: setup
 	bash demo.sh $(DEMO)
 
 # Every benchmark prints a table; `make bench BENCH_ARGS=--quick` for a shorter run. The learning benchmark
-# trains for about 45 minutes and has a target of its own: `make bench-learning`.
+# trains for about 25 minutes and has a target of its own: `make bench-learning`.
 bench: setup
 	@for script in bench/bench_*.py; do \
 		[ "$$script" = bench/bench_learning.py ] && continue; \

@@ -11,8 +11,8 @@ ratios of ``val``, timings) and ``OUT/learning.png``, and prints the curve and t
 Target (issue 25): held-out mIoU@max >= 2x the prior's, and every class with >= 1 % of the held-out pixels
 above its prior IoU.
 
-Run: ``.venv/bin/python bench/bench_learning.py [--quick] [--out DIR]`` (``make bench-learning``; the full
-run takes about 45 minutes on 2 cores, ``--quick`` a few).
+Run: ``.venv/bin/python bench/bench_learning.py [--quick] [--out DIR]`` (``make bench-learning``; the default
+run, 6 epochs of 440 steps, takes about 25 minutes on 2 quiet cores, ``--quick`` a few).
 """
 
 from __future__ import annotations
@@ -97,8 +97,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench-out/learning"))
     parser.add_argument("--scenes", type=int, default=66, help="synthetic trainval scenes (2/3 train, 1/3 val)")
     parser.add_argument("--frames-per-scene", type=int, default=20)
-    parser.add_argument("--epochs", type=int, default=14)
-    parser.add_argument("--eval-every", type=int, default=2)
+    parser.add_argument("--epochs", type=int, default=6)
+    parser.add_argument("--eval-every", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2, help="build workers")
     parser.add_argument("--quick", action="store_true", help="9 scenes of 8 frames, 3 epochs: checks the chain")
     args = parser.parse_args()
