@@ -23,12 +23,13 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 # The library tests under each OpenBLAS kernel family: BLAS/LAPACK results differ in the last bits by
-# CPU, so a test that passes on one kind of machine must pass on all. Not part of `make test`.
+# CPU, so a test that passes on one kind of machine must pass on all. Not part of `make test`; the slow
+# overfit check (torch, not numpy's OpenBLAS) is left out.
 BLAS_CORETYPES := Sandybridge Haswell SkylakeX Zen
 test-blas: setup
 	@failed=; for core in $(BLAS_CORETYPES); do \
 		echo "== OPENBLAS_CORETYPE=$$core"; \
-		OPENBLAS_CORETYPE=$$core $(BIN)/python -m pytest -q -p no:cacheprovider tests/stitcher tests/onebev_model \
+		OPENBLAS_CORETYPE=$$core $(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" tests/stitcher tests/onebev_model \
 			|| failed="$$failed $$core"; \
 	done; test -z "$$failed" || { echo "failed under:$$failed"; exit 1; }
 
