@@ -1,6 +1,6 @@
 """Does training learn the view? The tiny preset on a varied synthetic world, scored on held-out scenes.
 
-Synthesises a nuScenes v1.0-trainval root (``--scenes``, about two thirds in the devkit's ``train`` split and
+Synthesises (once per size, kept in ``OUT/data-SCENESxFRAMES``) a nuScenes v1.0-trainval root (``--scenes``, about two thirds in the devkit's ``train`` split and
 one third in ``val``: different scenes, so different districts and layouts), builds it with ``--classes
 map+objects``, trains the ``tiny`` preset on ``train`` for ``--epochs`` and scores ``val`` every
 ``--eval-every`` epochs. ``val`` is held out: it is only scored (``keep_best`` off: no best.pt, nothing is
@@ -37,32 +37,33 @@ from stitcher.synth import make_nuscenes
 MIN_PIXEL_SHARE = 0.01
 
 
-def synthesise_and_build(out: Path, scenes: int, frames_per_scene: int, workers: int) -> dict[str, float]:
-    """OUT/raw (the synthetic root) and OUT/n360 (its shards), each skipped when already complete."""
+def synthesise_and_build(data: Path, scenes: int, frames_per_scene: int, workers: int) -> dict[str, float]:
+    """DATA/raw (the synthetic root) and DATA/n360 (its shards), each skipped when already complete."""
     seconds = {}
-    if not (out / "raw" / "v1.0-trainval" / "scene.json").exists():
+    if not (data / "raw" / "v1.0-trainval" / "scene.json").exists():
         start = time.perf_counter()
-        shutil.rmtree(out / "raw", ignore_errors=True)
-        make_nuscenes(out / "raw", version="v1.0-trainval", scenes=scenes, frames_per_scene=frames_per_scene)
+        shutil.rmtree(data / "raw", ignore_errors=True)
+        make_nuscenes(data / "raw", version="v1.0-trainval", scenes=scenes, frames_per_scene=frames_per_scene)
         seconds["synth_s"] = time.perf_counter() - start
     start = time.perf_counter()
-    source = NuScenesSource(out / "raw", "v1.0-trainval", objects=ObjectLabels())
-    run_build(prepare_build(source, out / "n360", options=BuildOptions(workers=workers, shard_size=64),
+    source = NuScenesSource(data / "raw", "v1.0-trainval", objects=ObjectLabels())
+    run_build(prepare_build(source, data / "n360", options=BuildOptions(workers=workers, shard_size=64),
                             splits=["train", "val"]))
     seconds["build_s"] = time.perf_counter() - start
     return seconds
 
 
-def report(out: Path, run: Path, seconds: dict[str, float]) -> dict:
-    """learning.json and learning.png from the run's evaluations; prints the curve and the final table."""
+def report(out: Path, data: Path, run: Path, seconds: dict[str, float]) -> dict:
+    """OUT/learning.json and OUT/learning.png from the run's evaluations on the shards in DATA/n360; prints the
+    curve and the final table."""
     record = json.loads((run / "config.json").read_text())
     classes = record["classes"]
     curve = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line]
-    share = dict(zip(classes, shard_set_stats(out / "n360", "val").counts.pixel_ratio.tolist()))
+    share = dict(zip(classes, shard_set_stats(data / "n360", "val").counts.pixel_ratio.tolist()))
     last = curve[-1]
     judged = [c for c in classes if share[c] >= MIN_PIXEL_SHARE]
     result = {
-        "train_frames": shard_set_stats(out / "n360", "train").splits["train"].frames,
+        "train_frames": shard_set_stats(data / "n360", "train").splits["train"].frames,
         "val_frames": last["frames"], "steps": last["step"], "seconds": seconds,
         "curve": [{"step": r["step"], "epoch": r["epoch"], "miou@max": r["miou@max"], "iou@max": r["iou@max"],
                    "rings": {ring: v["miou@max"] for ring, v in r.get("rings", {}).items()}} for r in curve],
@@ -105,16 +106,17 @@ def main() -> None:
     if args.quick:
         args.scenes, args.frames_per_scene, args.epochs, args.eval_every = 9, 8, 3, 1
     print(load_average("start"))
-    seconds = synthesise_and_build(args.out, args.scenes, args.frames_per_scene, args.workers)
+    data = args.out / f"data-{args.scenes}x{args.frames_per_scene}"  # kept between runs of the same size
+    seconds = synthesise_and_build(data, args.scenes, args.frames_per_scene, args.workers)
     run = args.out / "run"
-    shutil.rmtree(run, ignore_errors=True)  # a fresh curve every time; the data is kept
+    shutil.rmtree(run, ignore_errors=True)  # a fresh curve every time
     cfg = resolve("tiny", {"train_split": "train", "val_split": "val", "epochs": str(args.epochs),
                            "warmup_epochs": "0.25", "cosine_epochs": str(args.epochs - 0.25),
                            "eval_every": str(args.eval_every), "keep_best": "false"})
     start = time.perf_counter()
-    train(args.out / "n360", run, cfg, device="cpu")
+    train(data / "n360", run, cfg, device="cpu")
     seconds["train_s"] = time.perf_counter() - start
-    report(args.out, run, seconds)
+    report(args.out, data, run, seconds)
     print(", ".join(f"{name} {value:.0f}" for name, value in seconds.items()))
     print(load_average("end"))
 
