@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 
 import pytest
 from hypothesis import settings
+
+from tests.support import private_copy
 
 # CI sets HYPOTHESIS_PROFILE=ci (.ci/run): the same examples on every run, so a red CI reproduces exactly.
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
@@ -34,6 +35,4 @@ def lut_cache(tmp_path_factory) -> Path:
 @pytest.fixture
 def broken_root(synth_root, tmp_path) -> Path:
     """A private copy of the test module's synthetic root (its ``synth_root``) that a test may damage."""
-    root = tmp_path / "root"
-    shutil.copytree(synth_root, root)
-    return root
+    return private_copy(synth_root, tmp_path)

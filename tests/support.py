@@ -18,6 +18,7 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import subprocess
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -403,3 +404,10 @@ def shrunk_copy(data_dir: Path, split: str, out: Path, size: tuple[int, int],
         panorama={**manifest["panorama"], "height": size[0], "width": size[1], "codec": "png"},
         bev=manifest["bev"]))
     return out
+
+
+def private_copy(source: Path, tmp_path: Path) -> Path:
+    """A copy of a session's or module's data folder that one test may damage (``tmp_path/copy``)."""
+    copy = tmp_path / "copy"
+    shutil.copytree(source, copy)
+    return copy

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +12,7 @@ from click.testing import CliRunner, Result
 from cli.import_ import main as import_main
 from cli.verify import main
 from stitcher.synth.release import make_release
-from tests.support import assert_fails_naming, build_synthetic_nuscenes, flip_panorama_bytes, set_label_value, \
+from tests.support import private_copy, assert_fails_naming, build_synthetic_nuscenes, flip_panorama_bytes, set_label_value, \
     truncate_file
 
 
@@ -24,9 +23,8 @@ def built(tmp_path_factory) -> Path:
 
 @pytest.fixture
 def out(built, tmp_path) -> Path:
-    copy = tmp_path / "copy"
-    shutil.copytree(built, copy)
-    return copy
+    """A private copy of the build that a test may damage."""
+    return private_copy(built, tmp_path)
 
 
 def verify(out: Path, *extra: str) -> Result:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +10,7 @@ import pytest
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.verify import Problem, verify_shard_set
-from tests.support import (build_synthetic_nuscenes, edit_manifest, flip_panorama_bytes, set_label_value,
+from tests.support import (build_synthetic_nuscenes, edit_manifest, flip_panorama_bytes, private_copy, set_label_value,
                            truncate_file)
 
 SHARD = "mini_train/shard-00001.h5"  # the second shard of mini_train: 2 scenes x 3 frames, 2 frames a shard
@@ -25,9 +24,7 @@ def built(tmp_path_factory) -> Path:
 @pytest.fixture
 def out(built, tmp_path) -> Path:
     """A private copy of the build that a test may damage."""
-    copy = tmp_path / "copy"
-    shutil.copytree(built, copy)
-    return copy
+    return private_copy(built, tmp_path)
 
 
 def problems(out: Path, deep: bool = False, workers: int = 1) -> list[Problem]:
