@@ -12,8 +12,8 @@ from click.testing import CliRunner, Result
 from cli.import_ import main as import_main
 from cli.verify import main
 from stitcher.synth.release import make_release
-from tests.support import private_copy, assert_fails_naming, build_synthetic_nuscenes, flip_panorama_bytes, set_label_value, \
-    truncate_file
+from tests.support import (assert_fails_naming, build_synthetic_nuscenes, flip_panorama_bytes, private_copy,
+                           set_label_value, truncate_file)
 
 
 @pytest.fixture(scope="module")
