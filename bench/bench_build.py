@@ -48,14 +48,14 @@ import numpy as np
 from benchlib import StitchFloor, load_average
 
 from stitcher.build import BuildOptions, prepare_build, run_build
-from stitcher.camera import Rig
-from stitcher.codec import decode_image_bytes, encode_panorama
-from stitcher.geometry import PaperGeometry
-from stitcher.lut import get_lookup_table
-from stitcher.remap import apply_border_rule, blend_cells, remap_segments
-from stitcher.shards import ShardWriter
+from stitcher.formats.codec import decode_image_bytes, encode_panorama
+from stitcher.formats.shards import ShardWriter
 from stitcher.sources.base import DataSource, FrameRef
 from stitcher.sources.nuscenes import NuScenesSource
+from stitcher.stitching.camera import Rig
+from stitcher.stitching.geometry import PaperGeometry
+from stitcher.stitching.lut import get_lookup_table
+from stitcher.stitching.remap import apply_border_rule, blend_cells, remap_segments
 from stitcher.synth import make_nuscenes
 
 TARGET_STITCH, TARGET_BUILD, TARGET_SCALING = 1.1, 1.3, 1.8

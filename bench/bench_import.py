@@ -2,7 +2,7 @@
 
 The import keeps the release's JPEG bytes (header check only) and casts its h5 labels, so its floor
 is reading the two files of a frame; a check by full decoding is shown for contrast. The step rows
-take a frame apart: panorama check, labels (inflated by ``stitcher.h5deflate`` with zlib-ng, or zlib
+take a frame apart: panorama check, labels (inflated by ``stitcher.formats.h5deflate`` with zlib-ng, or zlib
 where it is missing: the row names which), and the shard write (HDF5 append with gzip-1 labels, then
 the commit: the sha256 of the whole file, computed while the fsync waits for the disk; per frame). The
 sha256 of that shard file alone is shown below it, and added to the read floor as "best any import can
@@ -17,7 +17,7 @@ Columns: "ms/frame" is wall time per frame of that step alone on one thread; "fr
 a row's ms/frame by the "read files" row of the same dataset; "x h5py" divides a run's frames/s per
 worker by the baseline run "import, 1 worker, steady, h5py labels" of the same dataset, measured just
 before it in this process: the same pipeline with the labels read by h5py's own filter pipeline instead
-of ``stitcher.h5deflate`` (as before that module). Import rows are whole runs of the pipeline: 1 worker
+of ``stitcher.formats.h5deflate`` (as before that module). Import rows are whole runs of the pipeline: 1 worker
 in-process, shard size 256, "whole" from plan to manifest, "steady" between the first and the last
 finished frame (what a long import runs at, less the last shard's commit: with --quick's single shard,
 no commit at all); 2 workers, shard size 128 (so that both work), steady.
@@ -44,8 +44,8 @@ import numpy as np
 from bench_build import one_thread, print_table, timed_build
 from benchlib import load_average
 
-from stitcher.h5deflate import INFLATER
-from stitcher.shards import ShardWriter, file_sha256
+from stitcher.formats.h5deflate import INFLATER
+from stitcher.formats.shards import ShardWriter, file_sha256
 from stitcher.sources.release import LABEL_DATASET, ReleaseSource, binary_labels
 from stitcher.synth.release import make_release, release_panorama
 

@@ -21,11 +21,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from benchlib import load_average
 
-from stitcher import shards
 from stitcher.classes import NUSCENES_CLASSES
+from stitcher.formats import shards
 from stitcher.sources.nuscenes_map import MapRasterizer
 from stitcher.sources.nuscenes_objects import rasterize_boxes
 from stitcher.synth.map_builder import LOCATION, MapJson, devkit_labels, pose, rect

@@ -28,10 +28,10 @@ from benchlib import load_average
 from onebev_model.training import train
 from onebev_model.training_config import resolve
 from stitcher.build import BuildOptions, prepare_build, run_build
-from stitcher.preview import learning_chart
+from stitcher.reports.preview import learning_chart
+from stitcher.reports.stats import shard_set_stats
 from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.sources.nuscenes_objects import ObjectLabels
-from stitcher.stats import shard_set_stats
 from stitcher.synth import make_nuscenes
 
 MIN_PIXEL_SHARE = 0.01

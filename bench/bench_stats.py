@@ -22,8 +22,9 @@ import numpy as np
 from benchlib import load_average
 
 from stitcher.classes import NUSCENES_CLASSES
-from stitcher.shards import ShardReader, ShardWriter, make_manifest, read_manifest, shard_relpath, write_manifest
-from stitcher.stats import class_pixels, shard_set_stats
+from stitcher.formats.shards import (ShardReader, ShardWriter, make_manifest, read_manifest, shard_relpath,
+                                     write_manifest)
+from stitcher.reports.stats import class_pixels, shard_set_stats
 
 DATASET = "nuscenes-360"
 SHARD_FRAMES = 500

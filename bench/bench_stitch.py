@@ -30,9 +30,9 @@ import numpy as np
 from benchlib import StitchFloor, load_average, load_scene_0061, timed
 
 from stitcher.classes import NUSCENES_CAMERAS
-from stitcher.codec import decode_image_bytes, encode_panorama
-from stitcher.geometry import CalibratedGeometry, Geometry, PaperGeometry
-from stitcher.lut import KERNELS, LookupTable, build_lookup_table, get_lookup_table, load_table, save_table
+from stitcher.formats.codec import decode_image_bytes, encode_panorama
+from stitcher.stitching.geometry import CalibratedGeometry, Geometry, PaperGeometry
+from stitcher.stitching.lut import KERNELS, LookupTable, build_lookup_table, get_lookup_table, load_table, save_table
 
 GEOMETRIES = (PaperGeometry(), CalibratedGeometry())  # the default of each, as onebev-build uses them
 

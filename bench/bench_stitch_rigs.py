@@ -23,8 +23,8 @@ import numba
 from bench_stitch import our_frame
 from benchlib import StitchFloor, load_average, timed
 
-from stitcher.geometry import CalibratedGeometry
-from stitcher.lut import build_lookup_table
+from stitcher.stitching.geometry import CalibratedGeometry
+from stitcher.stitching.lut import build_lookup_table
 from stitcher.synth.far_scene import far_scene
 from stitcher.synth.rig import nuscenes_rig
 from stitcher.synth.rigs import fisheye_pair, ring7

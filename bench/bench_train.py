@@ -27,9 +27,9 @@ from onebev_model import OneBEV
 from onebev_model.data import ShardDataset, collate
 from onebev_model.training_config import PRESETS
 from stitcher.classes import NUSCENES_CLASSES
-from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
-from stitcher.procedural_shards import photo_like_panorama
-from stitcher.shards import ShardReader, ShardWriter
+from stitcher.formats.shards import ShardReader, ShardWriter
+from stitcher.stitching.panorama import PANO_HEIGHT, PANO_WIDTH
+from stitcher.synth.procedural_shards import photo_like_panorama
 
 PAPER_INPUT = PRESETS["nuscenes-360"].model.input_size
 

@@ -70,9 +70,9 @@ from onebev_model.model import OneBEV
 from onebev_model.scan import scan_backend, selective_scan_fn, selective_scan_reference
 from onebev_model.training import train
 from onebev_model.training_config import resolve
-from stitcher.atomic import write_text_atomic
 from stitcher.classes import NUSCENES_CLASSES
-from stitcher.procedural_shards import QUALITY, photo_like_panorama, write_procedural_shards
+from stitcher.formats.atomic import write_text_atomic
+from stitcher.synth.procedural_shards import QUALITY, photo_like_panorama, write_procedural_shards
 
 TARGETS = {"scan_speedup": 20.0, "scan_rel_error": 1e-3, "step_s": 0.5, "reserved_memory_gb": 40.0}
 DEFAULT_BUDGET_MIN = 8.0

@@ -14,14 +14,13 @@ import click
 from cli.errors import BadFlag, OneLineGroup, user_error
 from cli.progress import ProgressBar
 from cli.version import version_option
-from stitcher.build import (CODECS, BuildEstimate, BuildOptions, BuildSummary, Part, PreparedBuild,
-                            check_free_space, estimate_build, format_bytes, free_bytes, prepare_build, run_build,
-                            write_manifest_only)
-from stitcher.camera_subset import CameraSubset
+from stitcher.build import (CODECS, BuildEstimate, BuildOptions, BuildSummary, Part, PreparedBuild, check_free_space,
+                            estimate_build, format_bytes, free_bytes, prepare_build, run_build, write_manifest_only)
 from stitcher.classes import DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS
 from stitcher.errors import OneBevError
-from stitcher.geometry import DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, Geometry, resolve
 from stitcher.sources.base import DataSource
+from stitcher.stitching.camera_subset import CameraSubset
+from stitcher.stitching.geometry import DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, Geometry, resolve
 
 
 def _parse_part(ctx: click.Context, param: click.Parameter, value: str) -> Part:

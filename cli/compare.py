@@ -13,9 +13,9 @@ from cli.errors import OneLineCommand, check_split, user_error
 from cli.progress import ProgressBar
 from cli.version import version_option
 from onebev_model.metrics import format_table
-from stitcher.atomic import write_text_atomic
-from stitcher.compare import Comparison, compare_shard_sets, plot_psnr
 from stitcher.errors import OneBevError
+from stitcher.formats.atomic import write_text_atomic
+from stitcher.reports.compare import Comparison, compare_shard_sets, plot_psnr
 
 
 def _db(value: float | None) -> str:

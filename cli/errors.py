@@ -1,19 +1,21 @@
 """How every command reports a refused input: one ``Error:`` line, never a traceback or a usage block.
 
-A refused flag value exits with status 2: click's own checks, and library messages of the form
-``--flag VALUE: why``. Anything else, a bad input file or folder included (``--flag: PATH ...`` or
-``PATH: why``), exits with status 1. Commands check their flags before writing anything.
+A refused flag value exits with status 2: click's own checks, a library :class:`ConfigError` (shown under the
+flag its field came from: ``--flag VALUE: why``) and library messages of that form. Anything else, a bad input
+file or folder included (``--flag: PATH ...`` or ``PATH: why``), exits with status 1. Commands check their flags
+before writing anything.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from pathlib import Path
 
 import click
 
-from stitcher.errors import OneBevError
-from stitcher.shards import read_manifest
+from stitcher.errors import ConfigError, OneBevError
+from stitcher.formats.shards import read_manifest
 
 
 class BadFlag(click.ClickException):
@@ -25,8 +27,18 @@ class BadFlag(click.ClickException):
 _REFUSED_VALUE = re.compile(r"--[a-z0-9-]+ [^:]")  # "--flag VALUE: why"
 
 
-def user_error(error: OneBevError) -> click.ClickException:
-    """The one-line CLI error for a library error: a refused flag value (exit 2) or a bad input (exit 1)."""
+def flag_of(field: str, flags: Mapping[str, str] | None = None) -> str:
+    """The flag a configuration field is set by: ``flags[field]``, else ``--`` + the field with dashes."""
+    return (flags or {}).get(field) or "--" + field.replace("_", "-")
+
+
+def user_error(error: OneBevError, flags: Mapping[str, str] | None = None) -> click.ClickException:
+    """The one-line CLI error for a library error: a refused flag value (exit 2) or a bad input (exit 1).
+
+    ``flags`` names the flag of each :class:`ConfigError` field whose flag is not the field's own name.
+    """
+    if isinstance(error, ConfigError):
+        return BadFlag(f"{flag_of(error.field, flags)} {error.value}: {error.reason}")
     text = str(error)
     return BadFlag(text) if _REFUSED_VALUE.match(text) else click.ClickException(text)
 

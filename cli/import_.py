@@ -7,15 +7,15 @@ from pathlib import Path
 
 import click
 
-from cli.errors import OneLineGroup, user_error
 from cli.build import build_from_flags, plan_options
+from cli.errors import OneLineGroup, user_error
 from cli.version import version_option
 from stitcher.build import Part
-from stitcher.camera_subset import CameraSubset
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
 from stitcher.errors import OneBevError
-from stitcher.geometry import Geometry
 from stitcher.sources.release import LAYOUTS
+from stitcher.stitching.camera_subset import CameraSubset
+from stitcher.stitching.geometry import Geometry
 
 # The authors' stitcher is the paper geometry, written by cv2.imwrite at its default JPEG quality.
 RELEASE_GEOMETRY, RELEASE_CODEC, RELEASE_QUALITY = "paper", "jpeg", 95

@@ -12,13 +12,13 @@ from cli.errors import OneLineCommand, check_split, user_error
 from cli.version import version_option
 from onebev_model.inference import load_trained, predict_image, predict_image_file, predict_stored_frame
 from onebev_model.training import pick_device
-from stitcher.equirect import equirect_to_panorama
 from stitcher.errors import DataError, OneBevError
-from stitcher.preview import prediction_figure
+from stitcher.reports.preview import prediction_figure
+from stitcher.stitching.equirect import equirect_to_panorama
 
 
 def _load_equirect(path: Path, yaw_deg: float) -> tuple[np.ndarray, str]:
-    """A 2:1 equirectangular photo as a panorama of our frame (``stitcher.equirect``), with a title."""
+    """A 2:1 equirectangular photo as a panorama of our frame (``stitcher.stitching.equirect``), with a title."""
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise DataError(f"--equirect: {path} is not a readable image")

@@ -2,7 +2,7 @@
 
 The libraries never print; they report progress through a callback or a reporter object, and
 :class:`ProgressBar` is what every command hands them: ``advance`` for ``stitcher.build.run_build``
-and ``stitcher.compare`` (frames built and skipped since the last call), ``reached`` for the
+and ``stitcher.reports.compare`` (frames built and skipped since the last call), ``reached`` for the
 synthesisers (done of total),
 and ``progress``/``step``/``info`` for ``onebev_model.training``'s ``Reporter`` (one bar per loop).
 """

@@ -9,12 +9,12 @@ import click
 
 from cli.errors import BadFlag, OneLineCommand, check_split, user_error
 from cli.version import version_option
-from stitcher.camera_subset import CameraSubset
 from stitcher.errors import OneBevError
-from stitcher.geometry import resolve
-from stitcher.lut import get_lookup_table
-from stitcher.preview import coverage_figure, preview_frame
-from stitcher.rig_file import read_rig
+from stitcher.reports.preview import coverage_figure, preview_frame
+from stitcher.stitching.camera_subset import CameraSubset
+from stitcher.stitching.geometry import resolve
+from stitcher.stitching.lut import get_lookup_table
+from stitcher.stitching.rig_file import read_rig
 
 
 @click.command(cls=OneLineCommand)

@@ -10,8 +10,8 @@ import click
 from cli.errors import OneLineCommand, check_split, user_error
 from cli.version import version_option
 from stitcher.errors import OneBevError
-from stitcher.preview import ratio_chart
-from stitcher.stats import ALL_SPLITS, DatasetStats, raw_deepaccident_stats, shard_set_stats
+from stitcher.reports.preview import ratio_chart
+from stitcher.reports.stats import ALL_SPLITS, DatasetStats, raw_deepaccident_stats, shard_set_stats
 
 
 def format_report(stats: DatasetStats) -> str:

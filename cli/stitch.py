@@ -10,11 +10,11 @@ from cli.errors import OneLineCommand, user_error
 from cli.progress import ProgressBar
 from cli.version import version_option
 from stitcher.build import available_cores
-from stitcher.codec import CODECS
 from stitcher.errors import OneBevError
-from stitcher.geometry import DEFAULT_SPHERE_RADIUS_M, resolve
-from stitcher.rig_file import read_rig
-from stitcher.stitch_folder import SUMMARY_FILE, StitchOptions, stitch_folder
+from stitcher.formats.codec import CODECS
+from stitcher.stitching.geometry import DEFAULT_SPHERE_RADIUS_M, resolve
+from stitcher.stitching.rig_file import read_rig
+from stitcher.stitching.stitch_folder import SUMMARY_FILE, StitchOptions, stitch_folder
 
 
 @click.command(cls=OneLineCommand)

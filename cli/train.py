@@ -11,10 +11,10 @@ import click
 from cli.errors import BadFlag, OneLineCommand, check_split, user_error
 from cli.progress import ProgressBar
 from cli.version import version_option
-from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help
 from onebev_model.training import saved_config, train
+from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help
 from stitcher.errors import OneBevError
-from stitcher.preview import learning_chart
+from stitcher.reports.preview import learning_chart
 
 
 def _override_options(command):

@@ -12,8 +12,8 @@ from cli.progress import ProgressBar
 from cli.version import version_option
 from stitcher.build import available_cores
 from stitcher.errors import OneBevError
-from stitcher.shards import read_manifest
-from stitcher.verify import Verification, verify_shard_set
+from stitcher.formats.shards import read_manifest
+from stitcher.reports.verify import Verification, verify_shard_set
 
 
 def format_verification(verification: Verification, wall_s: float) -> str:

@@ -33,7 +33,7 @@ from onebev_model.checkpointing import save_atomic
 from onebev_model.safe_torch_load import ForbiddenGlobal, restricted_torch_load
 from onebev_model.training_config import resolve
 from stitcher.errors import OneBevError
-from stitcher.shards import file_sha256
+from stitcher.formats.shards import file_sha256
 
 # Packages whose objects an mmengine checkpoint keeps beside the weights; none of them runs here.
 INERT_PACKAGES = ("mmengine", "mmcv", "mmseg", "mmdet", "numpy", "onebev")

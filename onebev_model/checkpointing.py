@@ -21,8 +21,8 @@ import torch
 
 from onebev_model import OneBEV
 from onebev_model.training_config import TrainConfig
-from stitcher.atomic import write_atomic
 from stitcher.errors import DataError, OneBevError
+from stitcher.formats.atomic import write_atomic
 
 
 class _ErrorKeepingFile:
@@ -50,7 +50,7 @@ class _ErrorKeepingFile:
 def save_atomic(state: dict[str, Any], path: Path) -> None:
     """Write ``state`` to ``path`` atomically: the file is whole or untouched.
 
-    A write the file system refuses raises the :class:`~stitcher.atomic.WriteError` naming ``path`` and the
+    A write the file system refuses raises the :class:`~stitcher.formats.atomic.WriteError` naming ``path`` and the
     cause, and leaves no temporary file.
     """
 

@@ -2,14 +2,14 @@
 
 A :class:`ShardDataset` indexes frames from the manifest's per-shard frame counts, so building it
 opens no HDF5 file: each DataLoader worker opens the shards it touches itself (h5py handles never
-cross into a worker). :func:`shard_loader` starts the workers from a clean forkserver process. A sample is the panorama decoded by ``stitcher.codec``, resized to the
+cross into a worker). :func:`shard_loader` starts the workers from a clean forkserver process. A sample is the panorama decoded by ``stitcher.formats.codec``, resized to the
 network input with bilinear interpolation (as the reference pipeline does), converted to RGB, plus
 its BEV masks; :func:`collate` turns a list of samples into float tensors. A frame that cannot be read (a
 damaged or cut shard) is a one-line DataError naming the shard file, the frame, the split and ``onebev-verify``
 (:meth:`ShardDataset.broken_frame`), from a DataLoader worker too (:func:`worker_error_message`).
 
 BEV masks are ``bev[c, i, j]`` with i the lidar x index (left to right) and j the lidar y index
-(back to front); panorama column azimuths follow :func:`stitcher.panorama.column_azimuth`.
+(back to front); panorama column azimuths follow :func:`stitcher.stitching.panorama.column_azimuth`.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from stitcher.codec import decode_panorama
 from stitcher.errors import DataError
-from stitcher.shards import ShardReader, manifest_shards, read_manifest
+from stitcher.formats.codec import decode_panorama
+from stitcher.formats.shards import ShardReader, manifest_shards, read_manifest
 
 
 def to_network_input(pano_bgr: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:

@@ -21,10 +21,10 @@ from onebev_model.metrics import format_table
 from onebev_model.model import OneBEV
 from onebev_model.training import Reporter, autocast_context, evaluate
 from onebev_model.training_config import TrainConfig
-from stitcher.atomic import write_text_atomic
-from stitcher.codec import decode_image
 from stitcher.errors import DataError, OneBevError
-from stitcher.shards import read_manifest
+from stitcher.formats.atomic import write_text_atomic
+from stitcher.formats.codec import decode_image
+from stitcher.formats.shards import read_manifest
 
 
 @dataclass(frozen=True)

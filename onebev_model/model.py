@@ -9,9 +9,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from onebev_model.backbone import VMambaBackbone
-from onebev_model.model_config import ModelConfig, preset_config
 from onebev_model.head import BevHead
 from onebev_model.loss import focal_loss
+from onebev_model.model_config import ModelConfig, preset_config
 from onebev_model.neck import FusionNeck
 from onebev_model.normalization import InputNormalization
 from onebev_model.view_transform import MambaViewTransform

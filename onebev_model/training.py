@@ -33,15 +33,14 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from onebev_model import OneBEV, load_pretrained_backbone
-from onebev_model.checkpointing import (
-    capture_rng, checkpoint_config, copy_atomic, load_checkpoint, restore_rng, save_atomic,
-)
+from onebev_model.checkpointing import (capture_rng, checkpoint_config, copy_atomic, load_checkpoint, restore_rng,
+                                        save_atomic)
 from onebev_model.data import ShardDataset, shard_loader, worker_error_message
 from onebev_model.metrics import SplitScores, ring_masks
 from onebev_model.training_config import TrainConfig
-from stitcher.atomic import append_text, make_folder, write_text_atomic
 from stitcher.errors import DataError, OneBevError
-from stitcher.shards import read_manifest
+from stitcher.formats.atomic import append_text, make_folder, write_text_atomic
+from stitcher.formats.shards import read_manifest
 
 T = TypeVar("T")
 

@@ -45,17 +45,17 @@ import cv2
 import numba
 import numpy as np
 
-from stitcher.atomic import stale_temporaries, write_failure, write_text_atomic
-from stitcher.camera import Rig
-from stitcher.camera_subset import CameraSubset
-from stitcher.codec import CODECS, decode_image_bytes, encode_panorama
 from stitcher.errors import DataError, OneBevError
-from stitcher.geometry import Geometry, PaperGeometry
-from stitcher.inputs import read_bytes
-from stitcher.lut import get_lookup_table
-from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
-from stitcher.shards import BEV_COMPRESSION, ShardWriter, make_manifest, shard_relpath, write_manifest
+from stitcher.formats.atomic import stale_temporaries, write_failure, write_text_atomic
+from stitcher.formats.codec import CODECS, decode_image_bytes, encode_panorama
+from stitcher.formats.inputs import read_bytes
+from stitcher.formats.shards import BEV_COMPRESSION, ShardWriter, make_manifest, shard_relpath, write_manifest
 from stitcher.sources.base import DataSource, FrameRef
+from stitcher.stitching.camera import Rig
+from stitcher.stitching.camera_subset import CameraSubset
+from stitcher.stitching.geometry import Geometry, PaperGeometry
+from stitcher.stitching.lut import get_lookup_table
+from stitcher.stitching.panorama import PANO_HEIGHT, PANO_WIDTH
 
 STATE_DIR = ".build"
 PLAN_FILE = "plan.json"
@@ -122,7 +122,7 @@ class BuildOptions:
 
     def __post_init__(self) -> None:
         if not isinstance(self.geometry, Geometry):
-            raise TypeError(f"geometry must be a stitcher.geometry.Geometry (see resolve), got {self.geometry!r}")
+            raise TypeError(f"geometry must be a stitcher.stitching.geometry.Geometry (see resolve), got {self.geometry!r}")
         problems = {
             "--codec": self.codec not in CODECS and f"choose from {', '.join(CODECS)}",
             "--quality": not 1 <= self.quality <= 100 and "must be in 1..100",

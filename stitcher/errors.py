@@ -22,3 +22,16 @@ class BadFrameError(DataError):
 
 class CalibrationError(OneBevError, ValueError):
     """A camera's calibration cannot describe a real camera (NaN, zero focal length, ...)."""
+
+
+class ConfigError(OneBevError, ValueError):
+    """A refused configuration value, named by its field (``sphere_radius``), never by a command-line flag.
+
+    The CLI shows it as the flag the value came from (``--sphere-radius 0: ...``, see ``cli.errors``).
+    """
+
+    def __init__(self, field: str, value: object, reason: str):
+        super().__init__(f"{field} {value}: {reason}")
+        self.field = field
+        self.value = value
+        self.reason = reason

@@ -34,13 +34,14 @@ from pyquaternion import Quaternion
 
 from stitcher.build import BuildOptions, prepare_build, run_build
 from stitcher.classes import NUSCENES_CLASSES
-from stitcher.lut import LookupTable
-from stitcher.panorama import column_azimuth
-from stitcher.procedural_shards import write_procedural_shards
-from stitcher.remap import SUBPIXEL, WEIGHT_ONE
-from stitcher.shards import ShardWriter, make_manifest, manifest_shards, read_manifest, shard_relpath, write_manifest
+from stitcher.formats.shards import (ShardWriter, make_manifest, manifest_shards, read_manifest, shard_relpath,
+                                     write_manifest)
 from stitcher.sources.nuscenes import NuScenesSource
+from stitcher.stitching.lut import LookupTable
+from stitcher.stitching.panorama import column_azimuth
+from stitcher.stitching.remap import SUBPIXEL, WEIGHT_ONE
 from stitcher.synth import make_nuscenes
+from stitcher.synth.procedural_shards import write_procedural_shards
 
 
 def assert_fails_naming(result, culprit: str, out: Path | None = None) -> None:
@@ -257,7 +258,7 @@ def reference_stitch(table: LookupTable, images: list[np.ndarray]) -> np.ndarray
 
 
 def _border_values(table: LookupTable, images: list[np.ndarray]) -> np.ndarray:
-    """(border pixels, 3) uint8 values of the border rule (stitcher.panorama.CameraSampling)."""
+    """(border pixels, 3) uint8 values of the border rule (stitcher.stitching.panorama.CameraSampling)."""
     cams = table.border_cameras
     qx, qy = np.floor(table.border_x * SUBPIXEL + 0.5), np.floor(table.border_y * SUBPIXEL + 0.5)
     x0, y0 = np.floor(qx / SUBPIXEL).astype(np.int64), np.floor(qy / SUBPIXEL).astype(np.int64)
@@ -369,7 +370,7 @@ def remount(path: Path, options: str) -> None:
 
 
 def temporaries(out: Path) -> list[Path]:
-    """Leftovers of unfinished atomic writes (stitcher.atomic's naming) anywhere under ``out``."""
+    """Leftovers of unfinished atomic writes (stitcher.formats.atomic's naming) anywhere under ``out``."""
     return [p for p in out.rglob(".*.tmp-*") if p.is_file()]
 
 

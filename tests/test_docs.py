@@ -23,7 +23,7 @@ from cli.build import main as build_main
 from cli.import_ import main as import_main
 from onebev_model.training import train
 from onebev_model.training_config import resolve
-from stitcher.shards import read_manifest
+from stitcher.formats.shards import read_manifest
 from stitcher.synth import make_deepaccident, make_nuscenes
 from stitcher.synth.release import make_release
 from tests.support import write_toy_shards

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from stitcher.camera import Rig
+from stitcher.stitching.camera import Rig
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,6 +48,12 @@ class BevGrid:
     size: tuple[int, int]
     resolution_m: float
     range_m: tuple[float, float, float, float]
+
+
+# The BEV label grids of the two benchmarks (DESIGN.md section 4), shared by the raw and the release sources.
+NUSCENES_BEV = BevGrid(size=(200, 200), resolution_m=0.5, range_m=(-50.0, 50.0, -50.0, 50.0))
+# The raw 1200 px BEV image spans 120 m; the 10%..90% crop keeps 96 m, 0.48 m per output pixel.
+DEEPACCIDENT_BEV = BevGrid(size=(200, 200), resolution_m=0.48, range_m=(-48.0, 48.0, -48.0, 48.0))
 
 
 class DataSource(ABC):

@@ -5,7 +5,7 @@ scenario, and per frame six camera images, a calib pickle and a top-down CARLA i
 (``BEV_instance_camera``, key ``data``) whose channel 2 is the semantic tag.
 
 The plan reads every calib file (with the restricted unpickler) and shares one :class:`Rig` object
-among frames whose calibrations are one rig up to noise (:class:`stitcher.camera.RigPool`: the real
+among frames whose calibrations are one rig up to noise (:class:`stitcher.stitching.camera.RigPool`: the real
 files are recomputed per frame in float32), so the pipeline builds one lookup table per distinct rig.
 """
 
@@ -20,16 +20,15 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
-from stitcher.camera import Rig, RigPool
-from stitcher.camera_subset import CameraSubset
 from stitcher.classes import DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
-from stitcher.codec import decode_image
 from stitcher.errors import BadFrameError, CalibrationError, DataError
-from stitcher.geometry import Geometry, PaperGeometry
-from stitcher.sources.base import DataSource, FrameRef
+from stitcher.formats.codec import decode_image
+from stitcher.sources.base import DEEPACCIDENT_BEV, DataSource, FrameRef
 from stitcher.sources.deepaccident_layout import AGENT, DeepAccidentLayout, Frame, read_bev_image
-from stitcher.sources.grids import DEEPACCIDENT_BEV
 from stitcher.sources.deepaccident_rig import RIG_CONVENTIONS, read_calib
+from stitcher.stitching.camera import Rig, RigPool
+from stitcher.stitching.camera_subset import CameraSubset
+from stitcher.stitching.geometry import Geometry, PaperGeometry
 
 DEFAULT_SPLITS = ("train", "val")
 BEV_SIZE = 200

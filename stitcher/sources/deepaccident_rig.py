@@ -10,7 +10,7 @@ hold a plain upper-triangular K and an optical-frame extrinsic. Both give the sa
 - :func:`paper_rig`: what the authors feed their stitcher (spec/stitcher.md): the lidar->camera
   rotation and translation used directly, nominal 70/110 degree FOVs.
 - :func:`calibrated_rig`: true camera->ego poses in this project's ego frame (x forward, y LEFT,
-  z up, metres) with OpenCV optical camera axes, as :class:`stitcher.camera.Camera` documents.
+  z up, metres) with OpenCV optical camera axes, as :class:`stitcher.stitching.camera.Camera` documents.
 """
 
 from __future__ import annotations
@@ -20,10 +20,10 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
-from stitcher import safe_pickle
-from stitcher.camera import Camera, Rig
 from stitcher.classes import DEEPACCIDENT_CAMERAS, NOMINAL_FOV_DEG
 from stitcher.errors import CalibrationError, DataError
+from stitcher.formats import safe_pickle
+from stitcher.stitching.camera import Camera, Rig
 
 UE_TO_EGO = np.diag([1.0, -1.0, 1.0])  # CARLA/UE vehicle axes (y right) -> our ego axes (y left)
 _REVERSE = np.eye(3)[::-1]

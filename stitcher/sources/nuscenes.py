@@ -22,13 +22,12 @@ from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
-from stitcher.camera import Rig, RigPool
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.errors import BadFrameError, DataError
-from stitcher.sources.base import DataSource, FrameRef
-from stitcher.sources.grids import NUSCENES_BEV
+from stitcher.sources.base import NUSCENES_BEV, DataSource, FrameRef
 from stitcher.sources.nuscenes_map import MapGeometryError, MapRepairs, rasterizer_for
 from stitcher.sources.nuscenes_objects import ObjectLabels, frame_boxes, rasterize_boxes
+from stitcher.stitching.camera import Rig, RigPool
 
 # Splits each release holds (DESIGN.md section 4 names only these five).
 VERSION_SPLITS = {

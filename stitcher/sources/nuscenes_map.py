@@ -47,7 +47,7 @@ from shapely.geometry.base import BaseGeometry
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.sources.map_patch import (PatchBox, PatchFrame, Runs, polygonal_parts, to_patch_frame,
-                                       unchanged_by_clipping)
+                                        unchanged_by_clipping)
 
 PATCH_SIZE_M = (100.0, 100.0)
 CANVAS = (200, 200)

@@ -27,15 +27,14 @@ from typing import Any, NamedTuple
 import h5py
 import numpy as np
 
-from stitcher import safe_pickle
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
 from stitcher.errors import BadFrameError, DataError
-from stitcher.h5deflate import deflate_layout, inflate
-from stitcher.inputs import read_bytes
-from stitcher.jpeg import read_jpeg_frame
-from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
-from stitcher.sources.base import BevGrid, DataSource, FrameRef
-from stitcher.sources.grids import DEEPACCIDENT_BEV, NUSCENES_BEV
+from stitcher.formats import safe_pickle
+from stitcher.formats.h5deflate import deflate_layout, inflate
+from stitcher.formats.inputs import read_bytes
+from stitcher.formats.jpeg import read_jpeg_frame
+from stitcher.sources.base import DEEPACCIDENT_BEV, NUSCENES_BEV, BevGrid, DataSource, FrameRef
+from stitcher.stitching.panorama import PANO_HEIGHT, PANO_WIDTH
 
 SPLITS = ("train", "val", "test")
 PANORAMA_SUFFIX = ".jpg"

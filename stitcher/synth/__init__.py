@@ -2,13 +2,25 @@
 
 ``make_nuscenes`` and ``make_deepaccident`` write whole datasets; ``make_district`` (a nuScenes scene's own
 road layout), ``make_world`` (the template town of the DeepAccident scenarios), ``Scene`` and the render
-functions are reusable (e.g. to judge a stitcher against the ideal panorama).
+functions are reusable (e.g. to judge a stitcher against the ideal panorama). ``procedural_shards`` writes
+shards directly, without a dataset, for the GPU check.
+
+The names are loaded on first use, so that ``stitcher.synth.procedural_shards`` imports neither the world
+nor the camera model (the GPU machine has no pyquaternion).
 """
 
-from stitcher.synth.deepaccident import make_deepaccident
-from stitcher.synth.nuscenes import make_nuscenes
-from stitcher.synth.render import Scene, cast_rays, render_camera, render_panorama, render_rays
-from stitcher.synth.world import World, make_district, make_world
+from __future__ import annotations
 
-__all__ = ["make_nuscenes", "make_deepaccident", "make_district", "make_world", "World", "Scene", "render_camera",
-           "render_rays", "cast_rays", "render_panorama"]
+import importlib
+from typing import Any
+
+_HOMES = {"make_nuscenes": "nuscenes", "make_deepaccident": "deepaccident", "make_district": "world",
+          "make_world": "world", "World": "world", "Scene": "render", "render_camera": "render",
+          "render_rays": "render", "cast_rays": "render", "render_panorama": "render"}
+__all__ = list(_HOMES)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_HOMES[name]}"), name)

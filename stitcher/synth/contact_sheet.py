@@ -3,7 +3,7 @@
 Layout (BGR, pixels): a title band; two rows of three camera tiles, each under a caption band -- front
 row FRONT_LEFT, FRONT, FRONT_RIGHT, back row BACK_LEFT, BACK, BACK_RIGHT (C3 C4 C5 / C2 C1 C6) -- so the
 left cameras sit on the left as in a bird's-eye view; to their right a square map panel as tall as the two
-rows, forward up and the ego's left on the left (:func:`stitcher.palette.bev_to_screen`), the ego marked at
+rows, forward up and the ego's left on the left (:func:`stitcher.reports.palette.bev_to_screen`), the ego marked at
 its centre by a triangle pointing forward; then the class legend. Tiles are the decoded JPEGs,
 shrunk with ``cv2.INTER_AREA`` when wider than the tile width (never enlarged), so a tile shows exactly
 what the dataset holds.
@@ -26,7 +26,7 @@ from pyquaternion import Quaternion
 
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS, NUSCENES_CLASSES
 from stitcher.errors import DataError, OneBevError
-from stitcher.palette import bev_to_screen, colorize, palette
+from stitcher.reports.palette import bev_to_screen, colorize, palette
 from stitcher.sources.deepaccident_layout import DeepAccidentLayout, read_bev_image
 from stitcher.synth.deepaccident import BEV_RESOLUTION_M
 from stitcher.synth.files import write_image

@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from stitcher.camera import Camera
 from stitcher.classes import DEEPACCIDENT_CAMERAS
 from stitcher.errors import OneBevError
+from stitcher.stitching.camera import Camera
 from stitcher.synth.files import write_bytes, write_image, write_npz, write_pickle
 from stitcher.synth.raster import top_view_rasters
 from stitcher.synth.render import Scene, render_camera, render_lidar

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from stitcher.camera import Rig
-from stitcher.geometry_calibrated import front_yaw, pixel_rays
-from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, panorama_to_ego, ray_directions
+from stitcher.stitching.camera import Rig
+from stitcher.stitching.geometry_calibrated import front_yaw, pixel_rays
+from stitcher.stitching.panorama import PANO_HEIGHT, PANO_WIDTH, panorama_to_ego, ray_directions
 
 
 def checkerboard_sky(directions: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Writers of the synthetic datasets' files, all through the one atomic writer (``stitcher.atomic``)."""
+"""Writers of the synthetic datasets' files, all through the one atomic writer (``stitcher.formats.atomic``)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from stitcher.atomic import write_bytes_atomic as write_bytes
+from stitcher.formats.atomic import write_bytes_atomic as write_bytes
 
 
 def write_json(path: Path, obj: Any) -> None:

@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 from pyquaternion import Quaternion
 
-from stitcher.camera import Rig
 from stitcher.classes import NUSCENES_CAMERAS, REFERENCE_CAMERA_INDEX
 from stitcher.errors import OneBevError
+from stitcher.stitching.camera import Rig
 from stitcher.synth.files import write_bytes, write_image, write_json
 from stitcher.synth.map_json import map_expansion
 from stitcher.synth.render import Scene, render_camera, render_lidar, render_panorama

@@ -18,9 +18,9 @@ import cv2
 import h5py
 import numpy as np
 
-from stitcher.atomic import write_atomic
-from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH
+from stitcher.formats.atomic import write_atomic
 from stitcher.sources.release import LABEL_DATASET, LABEL_FOLDER, LABEL_SUFFIX, LAYOUTS, PANORAMA_SUFFIX
+from stitcher.stitching.panorama import PANO_HEIGHT, PANO_WIDTH
 from stitcher.synth.files import write_bytes
 
 # nuScenes samples are 0.5 s apart; the first timestamp is the one of scene-0061's first sample.
@@ -55,7 +55,7 @@ def release_stems(dataset: str, count: int, first: int = 0) -> list[str]:
 
 
 def write_release_labels(path: Path, labels: np.ndarray) -> None:
-    """An authors' label file: dataset ``labels``, gzip 9, written atomically (``stitcher.atomic``)."""
+    """An authors' label file: dataset ``labels``, gzip 9, written atomically (``stitcher.formats.atomic``)."""
     def write(temporary: Path) -> None:
         with h5py.File(temporary, "w") as file:
             file.create_dataset(LABEL_DATASET, data=labels, compression="gzip", compression_opts=9)

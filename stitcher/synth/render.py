@@ -14,8 +14,8 @@ import numba
 import numpy as np
 from numba import parallel_chunksize
 
-from stitcher.camera import Camera
-from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, panorama_to_ego, ray_directions
+from stitcher.stitching.camera import Camera
+from stitcher.stitching.panorama import PANO_HEIGHT, PANO_WIDTH, panorama_to_ego, ray_directions
 from stitcher.synth.caster import SKY_HORIZON, SKY_ZENITH, BoxGrid, box_horizon, cast_camera_kernel, cast_kernel
 from stitcher.synth.raster import GROUND_COLOURS, Raster, ground_raster
 from stitcher.synth.world import BOX_KINDS, Pose, World

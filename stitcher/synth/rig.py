@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 from pyquaternion import Quaternion
 
-from stitcher.camera import Rig
 from stitcher.classes import NUSCENES_CAMERAS
+from stitcher.stitching.camera import Rig
 
 NATIVE_IMAGE_SIZE = (1600, 900)
 LIDAR_CHANNEL = "LIDAR_TOP"

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stitcher import lens
-from stitcher.camera import Camera, Rig
+from stitcher.stitching import lens
+from stitcher.stitching.camera import Camera, Rig
 
 MOUNT_RADIUS_M, MOUNT_HEIGHT_M = 0.4, 1.6
 

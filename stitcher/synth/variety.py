@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stitcher.shards import ShardReader, manifest_shards, read_manifest
+from stitcher.formats.shards import ShardReader, manifest_shards, read_manifest
 
 
 @dataclass(frozen=True)

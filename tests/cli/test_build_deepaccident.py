@@ -20,10 +20,10 @@ from click.testing import CliRunner
 from cli.build import main
 from cli.synth import main as synth_main
 from stitcher.classes import DEEPACCIDENT_CAMERAS, DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
-from stitcher.codec import decode_panorama
-from stitcher.shards import file_sha256, read_manifest
+from stitcher.formats.codec import decode_panorama
+from stitcher.formats.shards import file_sha256, read_manifest
+from stitcher.reports.stats import raw_deepaccident_stats
 from stitcher.sources.deepaccident import DeepAccidentSource
-from stitcher.stats import raw_deepaccident_stats
 from stitcher.synth import make_deepaccident
 from tests.support import assert_fails_naming
 

@@ -30,14 +30,14 @@ from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
 from cli.build import main
-from stitcher.camera_subset import CameraSubset
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
-from stitcher.codec import decode_panorama
-from stitcher.geometry import PaperGeometry
-from stitcher.lut import get_lookup_table
-from stitcher.shards import file_sha256, read_manifest
+from stitcher.formats.codec import decode_panorama
+from stitcher.formats.shards import file_sha256, read_manifest
 from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.sources.nuscenes_map import patch_devkit_multilinestring, rasterizer_for
+from stitcher.stitching.camera_subset import CameraSubset
+from stitcher.stitching.geometry import PaperGeometry
+from stitcher.stitching.lut import get_lookup_table
 from stitcher.synth import make_nuscenes
 from tests.support import (assert_fails_naming, assert_reproduces_reference, independent_mask, levelled, remount,
                            small_file_system, temporaries)
@@ -277,7 +277,7 @@ def test_resume_after_kill_gives_the_same_shards(broken_root, devkit, reference_
         with h5py.File(path, "r") as h5:
             assert len(h5["frame_id"]) == len(h5["pano"]) > 0
     done_before = {p.name for p in (out / ".build" / "done").glob("*.json")}
-    stale = out / "mini_val" / ".shard-00000.h5.tmp-otherhost-999999-1"  # stitcher.atomic's naming
+    stale = out / "mini_val" / ".shard-00000.h5.tmp-otherhost-999999-1"  # stitcher.formats.atomic's naming
     stale.parent.mkdir(exist_ok=True)
     stale.write_bytes(b"left by a killed writer")
 

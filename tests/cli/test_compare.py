@@ -17,7 +17,7 @@ from click.testing import CliRunner
 from cli.build import main as build_main
 from cli.compare import main
 from cli.import_ import main as import_main
-from stitcher.shards import ShardReader, manifest_shards, read_manifest
+from stitcher.formats.shards import ShardReader, manifest_shards, read_manifest
 from stitcher.sources.release import LAYOUTS
 from stitcher.synth import make_nuscenes
 from stitcher.synth.release import make_release, write_release_labels

@@ -7,8 +7,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from cli import build, compare, import_, predict, show, stats, summary, synth, train
-from cli import eval as evaluate
+from cli import build, compare, eval as evaluate, import_, predict, show, stats, summary, synth, train
 from tests.support import write_toy_shards
 
 TOY = "{toy}"  # placeholders filled per test: a shard folder, and a fresh output path under tmp_path

@@ -17,7 +17,7 @@ from click.testing import CliRunner, Result
 from cli.eval import main as eval_main
 from cli.import_ import main
 from cli.train import main as train_main
-from stitcher.shards import ShardReader, manifest_shards, read_manifest
+from stitcher.formats.shards import ShardReader, manifest_shards, read_manifest
 from stitcher.sources.release import LAYOUTS
 from stitcher.synth.release import make_release, write_release_labels
 from tests.support import assert_fails_naming, remount, small_file_system, temporaries
@@ -131,7 +131,7 @@ def _not_binary(root: Path, split: str, stem: str) -> Path:
 
 
 def _corrupt_chunk(root: Path, split: str, stem: str) -> Path:
-    """Zeroes in one stored label chunk: the zlib path (stitcher.h5deflate) finds no deflate stream."""
+    """Zeroes in one stored label chunk: the zlib path (stitcher.formats.h5deflate) finds no deflate stream."""
     path = root / "bev" / f"{stem}.h5"
     with h5py.File(path) as file:
         info = file["labels"].id.get_chunk_info(1)
@@ -160,7 +160,7 @@ def test_a_bad_frame_fails_naming_its_file_or_is_skipped(broken_release, tmp_pat
                          ids=["contiguous", "shuffle"])
 def test_label_files_of_another_layout_import_the_same(release, broken_release, tmp_path, options):
     """Labels h5py must read itself (not deflate-only chunks) give the shards, to the byte, that the
-    authors' deflate-only files give through stitcher.h5deflate."""
+    authors' deflate-only files give through stitcher.formats.h5deflate."""
     _, root, stems = broken_release
     for stem in stems["train"]:
         path = root / "bev" / f"{stem}.h5"

@@ -9,8 +9,8 @@ import numpy as np
 from click.testing import CliRunner
 
 from cli.show import main
-from stitcher.preview import coverage_image, coverage_size_px
-from stitcher.rig_file import rig_document
+from stitcher.reports.preview import coverage_image, coverage_size_px
+from stitcher.stitching.rig_file import rig_document
 from stitcher.synth.rigs import gap5
 
 

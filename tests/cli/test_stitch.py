@@ -12,8 +12,8 @@ import pytest
 from click.testing import CliRunner
 
 from cli.stitch import main
-from stitcher.codec import decode_image
-from stitcher.rig_file import rig_document
+from stitcher.formats.codec import decode_image
+from stitcher.stitching.rig_file import rig_document
 from stitcher.synth.far_scene import far_scene
 from stitcher.synth.rigs import fisheye_pair, gap5, ring7
 

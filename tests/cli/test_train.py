@@ -28,10 +28,10 @@ from cli.predict import main as predict_main
 from cli.train import draw_learning_curve, main as train_main
 from onebev_model import OneBEV
 from onebev_model.checkpointing import checkpoint_config
-from onebev_model.training_config import PRESETS, TrainConfig, parse_value, resolve
 from onebev_model.training import TrainingDiverged, WarmupCosine, open_tensorboard, train
+from onebev_model.training_config import PRESETS, TrainConfig, parse_value, resolve
 from stitcher.errors import OneBevError
-from stitcher.preview import prediction_figure_size_px
+from stitcher.reports.preview import prediction_figure_size_px
 from tests.support import (assert_fails_naming, flip_panorama_bytes, remount, small_file_system, temporaries,
                            truncate_file, write_toy_shards)
 

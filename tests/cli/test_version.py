@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from cli.synth import main as synth_main
-from stitcher.shards import make_manifest
+from stitcher.formats.shards import make_manifest
 
 PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"
 COMMANDS = sorted((entry for entry in importlib.metadata.distribution("onebev").entry_points

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from onebev_model.checkpointing import copy_atomic, save_atomic
-from stitcher.atomic import WriteError
+from stitcher.formats.atomic import WriteError
 from tests.support import remount, small_file_system, temporaries
 
 SMALL = {"weights": torch.arange(10), "epoch": 1}

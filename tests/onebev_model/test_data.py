@@ -17,15 +17,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from onebev_model.data import ShardDataset, circular_shift, collate, mirror, shard_loader, worker_error_message
 from onebev_model.training import batches
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import DataError
-from stitcher.panorama import column_azimuth
-from stitcher.shards import ShardWriter
+from stitcher.formats.shards import ShardWriter
+from stitcher.stitching.panorama import column_azimuth
 from tests.support import BEV, bev_azimuth, edit_manifest, toy_frame, write_toy_shards
 
 

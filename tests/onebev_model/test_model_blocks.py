@@ -7,13 +7,11 @@ from unittest import mock
 
 import torch
 import torch.nn.functional as F
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 import onebev_model.ss2d
-
-from onebev_model.model_config import ModelConfig
 from onebev_model.loss import focal_loss
+from onebev_model.model_config import ModelConfig
 from onebev_model.normalization import InputNormalization
 from onebev_model.patch import PatchMerging
 from onebev_model.position import sine_position_encoding

@@ -1,4 +1,4 @@
-"""Pillar anchors against the panorama frame as the stitcher defines it (stitcher.panorama), and in the model."""
+"""Pillar anchors against the panorama frame as the stitcher defines it (stitcher.stitching.panorama), and in the model."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 
 from onebev_model.model import build_model
 from onebev_model.pillar_anchors import EDGE, PILLAR_TOP_M, pillar_anchors
-from stitcher.panorama import PANO_HEIGHT, PANO_WIDTH, column_azimuth, row_elevation
+from stitcher.stitching.panorama import PANO_HEIGHT, PANO_WIDTH, column_azimuth, row_elevation
 
 ROWS, COLS, POINTS, RANGE_M, HEIGHT_M = 20, 16, 5, 50.0, 1.55
 

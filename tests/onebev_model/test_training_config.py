@@ -6,8 +6,7 @@ import dataclasses
 import json
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from onebev_model.model_config import preset_config
 from onebev_model.training_config import MODEL_OPTIONS, PRESETS, TrainConfig, apply_overrides, field_help, resolve

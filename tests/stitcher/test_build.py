@@ -11,18 +11,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
+from hypothesis import given, strategies as st
 
 from stitcher.build import BuildOptions, Part, plan_shards, prepare_build, run_build
-from stitcher.camera import Camera, Rig
 from stitcher.errors import OneBevError
-from stitcher.geometry import CalibratedGeometry
-from stitcher.inputs import read_bytes
-from stitcher.lut import build_lookup_table
-from stitcher.shards import ShardReader, read_manifest
-from stitcher.sources.base import DataSource, FrameRef
-from stitcher.sources.grids import NUSCENES_BEV
+from stitcher.formats.inputs import read_bytes
+from stitcher.formats.shards import ShardReader, read_manifest
+from stitcher.sources.base import NUSCENES_BEV, DataSource, FrameRef
+from stitcher.stitching.camera import Camera, Rig
+from stitcher.stitching.geometry import CalibratedGeometry
+from stitcher.stitching.lut import build_lookup_table
 from stitcher.synth.far_scene import far_scene
 from stitcher.synth.rigs import Mount, example_rig
 

@@ -112,9 +112,9 @@ def case_inputs(length: int, groups: int, extras: bool, softplus: bool, seed: in
 def errors(inputs64: dict, softplus: bool, dtype=None, **kwargs) -> dict[str, float]:
     """Relative max error (max |err| / max |reference|) of y and every gradient, triton in `dtype` vs float64."""
     import torch
-    from tests.support import scan_and_grads
 
     from onebev_model.scan import selective_scan_fn, selective_scan_reference
+    from tests.support import scan_and_grads
 
     inputs32 = {k: None if v is None else v.detach().to(dtype or torch.float32).requires_grad_() for k, v in inputs64.items()}
     y_ref, g_ref = scan_and_grads(selective_scan_reference, inputs64, delta_softplus=softplus)
@@ -129,9 +129,8 @@ def errors(inputs64: dict, softplus: bool, dtype=None, **kwargs) -> dict[str, fl
 
 def contended_cases() -> dict[str, object]:
     """Every contended case's errors, with the programs its launch gives each group (what the tests assert on)."""
-    from tests.support import make_inputs
-
     from onebev_model.scan import triton_scan
+    from tests.support import make_inputs
 
     results: dict[str, object] = {}
     for name, case in CONTENDED_CASES.items():
@@ -159,10 +158,10 @@ def device_guard() -> dict[str, object]:
 def special_cases(stock_scan) -> dict[str, object]:
     """float64 exactness, bf16 inputs, large steps, and the interpreter's own scan (`stock_scan`) against ours."""
     import torch
-    from tests.support import make_inputs
     from triton.runtime import interpreter
 
     from onebev_model.scan import selective_scan_fn
+    from tests.support import make_inputs
 
     results: dict[str, object] = {}
     exact = make_inputs(BATCH, DIM, 2, N_STATE, 100, seed=3)

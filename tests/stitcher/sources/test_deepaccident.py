@@ -8,8 +8,7 @@ import re
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CLASSES, DEEPACCIDENT_TAGS
 from stitcher.errors import DataError

@@ -12,15 +12,14 @@ import pickle
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
+from hypothesis import assume, given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
-from stitcher.camera import Camera
 from stitcher.classes import DEEPACCIDENT_CAMERAS
 from stitcher.errors import CalibrationError, DataError
-from stitcher.geometry_paper import euler_offsets
 from stitcher.sources.deepaccident_rig import calibrated_rig, decompose_projection, paper_rig, read_calib, rq
+from stitcher.stitching.camera import Camera
+from stitcher.stitching.geometry_paper import euler_offsets
 from stitcher.synth.deepaccident import camera_calibration
 
 SIZE = (1600, 900)

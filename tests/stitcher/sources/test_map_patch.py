@@ -8,14 +8,13 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
+from hypothesis import assume, given, settings, strategies as st
 from nuscenes.map_expansion.map_api import NuScenesMap
 from shapely import affinity
 
 from stitcher.classes import NUSCENES_CLASS_LAYERS
 from stitcher.sources.map_patch import (MARGIN_M, PatchFrame, apply_affine, rotation, scaling, translation,
-                                       unchanged_by_clipping)
+                                        unchanged_by_clipping)
 from stitcher.sources.nuscenes_map import MapRasterizer
 from stitcher.synth.map_builder import LOCATION, MapJson, devkit_labels, pose
 

@@ -7,10 +7,9 @@ import math
 from pathlib import Path
 
 import numpy as np
-import shapely
 import pytest
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
+import shapely
+from hypothesis import assume, given, settings, strategies as st
 from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
 
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES

@@ -11,8 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from pyquaternion import Quaternion
 
 from stitcher.classes import NUSCENES_OBJECT_CLASSES

@@ -16,7 +16,7 @@ from shapely.geometry import Point
 
 from cli.synth import main as synth_cli
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CAMERAS
-from stitcher.palette import palette
+from stitcher.reports.palette import palette
 from stitcher.synth import make_deepaccident, make_world
 from stitcher.synth.contact_sheet import MARKER_RADIUS, SURROUND_ORDER, deepaccident_contact_sheet
 from stitcher.synth.deepaccident import SPEED_MPS, WORLD_LOCATION

@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 import shapely
 from click.testing import CliRunner
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
 from nuscenes.utils import splits
@@ -25,10 +24,10 @@ from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
 from shapely.ops import unary_union
 
 from cli.synth import main as synth_cli
-from stitcher.camera import Camera
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASSES
 from stitcher.errors import DataError
-from stitcher.palette import palette
+from stitcher.reports.palette import palette
+from stitcher.stitching.camera import Camera
 from stitcher.synth import make_nuscenes
 from stitcher.synth.caster import MAX_DISTANCE_M
 from stitcher.synth.contact_sheet import (MARKER_RADIUS, SURROUND_ORDER, compose, nuscenes_contact_sheet,
