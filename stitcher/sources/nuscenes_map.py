@@ -7,8 +7,10 @@ several map layers (``divider``, ``drivable_area`` with ``segments``) is the OR 
 Four things differ from calling the devkit directly; none changes a mask the devkit can draw:
 
 * nuscenes-devkit 1.2.0 crashes on Shapely 2 when a line leaves and re-enters the patch (the clipped
-  line is a ``MultiLineString``, which Shapely 2 no longer iterates); :func:`patch_devkit_multilinestring`
-  fixes ``NuScenesMapExplorer.mask_for_lines``.
+  line is a ``MultiLineString``, which Shapely 2 no longer iterates, in ``NuScenesMapExplorer.mask_for_lines``);
+  here every piece of a clipped line is drawn as the devkit draws a line. The devkit itself is left as it
+  is: the reference labels of the tests fix it only for the duration of a call
+  (``stitcher.synth.map_builder.devkit_line_fix``).
 * the devkit rebuilds and clips every record of a layer for every patch, which costs about half a second
   per frame on a city map. :class:`MapRasterizer` builds each layer's geometries and an STRtree once and
   keeps only the records whose bounding box meets the patch's bounding box (a superset of those that
@@ -39,13 +41,12 @@ import cv2
 import numpy as np
 import shapely
 from nuscenes.map_expansion import map_api
-from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
+from nuscenes.map_expansion.map_api import NuScenesMap
 from shapely.errors import GEOSException
 from shapely.geometry import MultiPolygon, Polygon
-from shapely.geometry.base import BaseGeometry
 
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
-from stitcher.errors import DataError
+from stitcher.errors import ConfigError, DataError
 from stitcher.sources.map_patch import (PatchBox, PatchFrame, Runs, polygonal_parts, to_patch_frame,
                                         unchanged_by_clipping)
 
@@ -95,23 +96,6 @@ def lidar_patch(lidar2global: np.ndarray, *, patch_size_m: tuple[float, float] =
     x_axis = pose[:3, 0]
     angle = math.degrees(math.atan2(x_axis[1], x_axis[0]))
     return (float(pose[0, 3]), float(pose[1, 3]), *map(float, patch_size_m)), angle
-
-
-def _mask_for_lines(lines: BaseGeometry, mask: np.ndarray) -> np.ndarray:
-    """Shapely 2 proof ``NuScenesMapExplorer.mask_for_lines``: each part drawn as the devkit draws a line
-    (vertices truncated to int32, an open polyline, value 1, 2 px thick)."""
-    parts = shapely.get_parts(lines)
-    cv2.polylines(mask, [shapely.get_coordinates(part).astype(np.int32) for part in parts], False, 1, 2)
-    return mask
-
-
-def patch_devkit_multilinestring() -> None:
-    """Make the devkit draw clipped lines that fall apart into several pieces (idempotent).
-
-    Shapely 2 made ``MultiLineString`` non-iterable, so nuscenes-devkit 1.2.0's ``mask_for_lines``
-    raises ``TypeError`` as soon as a divider leaves and re-enters a patch.
-    """
-    NuScenesMapExplorer.mask_for_lines = staticmethod(_mask_for_lines)
 
 
 class _LayerIndex:
@@ -181,12 +165,11 @@ class MapRasterizer:
             patch_size_m: (height, width) of the patch in metres.
         """
         if drivable_area not in NUSCENES_CLASS_LAYERS:
-            raise ValueError(f"drivable_area must be one of {sorted(NUSCENES_CLASS_LAYERS)}, got {drivable_area!r}")
+            raise ConfigError("drivable_area", drivable_area, f"choose from {', '.join(NUSCENES_CLASS_LAYERS)}")
         self.class_layers = NUSCENES_CLASS_LAYERS[drivable_area]
         self.canvas = (int(canvas[0]), int(canvas[1]))
         self.patch_size_m = (float(patch_size_m[0]), float(patch_size_m[1]))
         self.map = _load_map(Path(dataroot), location)
-        patch_devkit_multilinestring()
         needed = dict.fromkeys(layer for cls in NUSCENES_CLASSES for layer in self.class_layers[cls])
         self.repairs = MapRepairs()
         try:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -17,9 +19,6 @@ from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
 
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
 
-# The devkit's own line drawing, captured on import, before anything patches it (the tests import this module
-# before any test runs).
-DEVKIT_MASK_FOR_LINES = NuScenesMapExplorer.__dict__["mask_for_lines"]
 LOCATION = "singapore-onenorth"
 
 POLYGON_LAYERS = ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
@@ -96,29 +95,40 @@ def pose(x: float, y: float, yaw_deg: float, tilt_deg: float = 0.0, z: float = 1
     return out
 
 
-def reference_mask_for_lines(lines, mask: np.ndarray) -> np.ndarray:
-    """The smallest fix of the devkit: its own ``mask_for_lines`` on each part of a multi-part line."""
-    for part in getattr(lines, "geoms", (lines,)):
-        DEVKIT_MASK_FOR_LINES.__func__(part, mask)
-    return mask
+@contextmanager
+def devkit_line_fix() -> Iterator[None]:
+    """The devkit with the smallest fix of its multi-part line bug, for the duration of the block only.
+
+    Shapely 2 no longer iterates a ``MultiLineString``, so nuscenes-devkit 1.2.0's ``mask_for_lines`` raises
+    ``TypeError`` on a line that leaves and re-enters a patch. Inside the block the devkit draws each part with
+    its own ``mask_for_lines``; the original is back afterwards, whatever happens.
+    """
+    original = NuScenesMapExplorer.__dict__["mask_for_lines"]
+
+    def each_part(lines, mask: np.ndarray) -> np.ndarray:
+        for part in getattr(lines, "geoms", (lines,)):
+            original.__func__(part, mask)
+        return mask
+
+    NuScenesMapExplorer.mask_for_lines = staticmethod(each_part)
+    try:
+        yield
+    finally:
+        NuScenesMapExplorer.mask_for_lines = original
 
 
 def devkit_labels(nusc_map: NuScenesMap, lidar2global: np.ndarray, drivable_area: str) -> np.ndarray:
     """The reference recipe (spec/datasets.md section 4) on the plain devkit with the smallest line fix.
 
-    Independent of ``stitcher.sources.nuscenes_map``: it swaps in :func:`reference_mask_for_lines` for the
-    duration of the call.
+    Independent of ``stitcher.sources.nuscenes_map``; the devkit is fixed only during the call
+    (:func:`devkit_line_fix`).
     """
     v = lidar2global[:3, :3] @ np.array([1.0, 0.0, 0.0])
     patch_box = (lidar2global[0, 3], lidar2global[1, 3], 100.0, 100.0)
     angle = math.degrees(math.atan2(v[1], v[0]))
     layers = NUSCENES_CLASS_LAYERS[drivable_area]
     names = sorted({layer for cls in NUSCENES_CLASSES for layer in layers[cls]})
-    installed = NuScenesMapExplorer.__dict__["mask_for_lines"]
-    NuScenesMapExplorer.mask_for_lines = staticmethod(reference_mask_for_lines)
-    try:
+    with devkit_line_fix():
         masks = nusc_map.get_map_mask(patch_box, angle, names, canvas_size=(200, 200)).transpose(0, 2, 1)
-    finally:
-        NuScenesMapExplorer.mask_for_lines = installed
     return np.stack([np.any(masks[[names.index(n) for n in layers[cls]]], axis=0) for cls in NUSCENES_CLASSES]
                     ).astype(np.uint8)

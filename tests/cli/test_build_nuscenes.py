@@ -34,11 +34,12 @@ from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_C
 from stitcher.formats.codec import decode_panorama
 from stitcher.formats.shards import file_sha256, read_manifest
 from stitcher.sources.nuscenes import NuScenesSource
-from stitcher.sources.nuscenes_map import patch_devkit_multilinestring, rasterizer_for
+from stitcher.sources.nuscenes_map import rasterizer_for
 from stitcher.stitching.camera_subset import CameraSubset
 from stitcher.stitching.geometry import PaperGeometry
 from stitcher.stitching.lut import get_lookup_table
 from stitcher.synth import make_nuscenes
+from stitcher.synth.map_builder import devkit_line_fix
 from tests.support import (assert_fails_naming, assert_reproduces_reference, independent_mask, levelled, remount,
                            small_file_system, temporaries)
 
@@ -103,7 +104,6 @@ def devkit_lidar2global(nusc: NuScenes, token: str) -> np.ndarray:
 
 def devkit_labels(nusc: NuScenes, root: Path, token: str, drivable_area: str) -> np.ndarray:
     """The label as the authors' script computes it: get_map_mask around LIDAR_TOP, transposed (0, 2, 1)."""
-    patch_devkit_multilinestring()
     lidar2global = devkit_lidar2global(nusc, token)
     rotation, centre = lidar2global[:3, :3], lidar2global[:3, 3]
     location = nusc.get("log", nusc.get("scene", nusc.get("sample", token)["scene_token"])["log_token"])["location"]
@@ -111,9 +111,10 @@ def devkit_labels(nusc: NuScenes, root: Path, token: str, drivable_area: str) ->
     angle = math.degrees(math.atan2(rotation[1, 0], rotation[0, 0]))
     layers = NUSCENES_CLASS_LAYERS[drivable_area]
     channels = []
-    for cls in NUSCENES_CLASSES:
-        masks = nusc_map.get_map_mask((centre[0], centre[1], 100, 100), angle, list(layers[cls]), (200, 200))
-        channels.append(masks.max(axis=0))
+    with devkit_line_fix():
+        for cls in NUSCENES_CLASSES:
+            masks = nusc_map.get_map_mask((centre[0], centre[1], 100, 100), angle, list(layers[cls]), (200, 200))
+            channels.append(masks.max(axis=0))
     return np.stack(channels).transpose(0, 2, 1)
 
 

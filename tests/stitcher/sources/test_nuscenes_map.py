@@ -13,11 +13,11 @@ from hypothesis import assume, given, settings, strategies as st
 from nuscenes.map_expansion.map_api import NuScenesMap, NuScenesMapExplorer
 
 from stitcher.classes import NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES
-from stitcher.errors import DataError
+from stitcher.errors import ConfigError, DataError
 from stitcher.sources import nuscenes_map
-from stitcher.sources.nuscenes_map import MapRasterizer, lidar_patch, patch_devkit_multilinestring, rasterizer_for
+from stitcher.sources.nuscenes_map import MapRasterizer, lidar_patch, rasterizer_for
 from stitcher.synth import map_builder
-from stitcher.synth.map_builder import DEVKIT_MASK_FOR_LINES, LOCATION, MapJson, devkit_labels, pose
+from stitcher.synth.map_builder import LOCATION, MapJson, devkit_labels, devkit_line_fix, pose
 
 ORIGIN = np.array([400.0, 700.0])  # where the fixture world sits in global metres
 
@@ -68,16 +68,14 @@ def street(street_root) -> dict:
     return {"devkit": NuScenesMap(str(street_root), LOCATION), **rasterizers}
 
 
-def test_unpatched_devkit_crashes_on_u_shaped_divider_and_patched_draws_both_pieces(street, monkeypatch):
-    assert DEVKIT_MASK_FOR_LINES.__func__ is not nuscenes_map._mask_for_lines, "captured an already patched devkit"
+def test_the_devkit_crashes_on_a_u_shaped_divider_and_draws_both_pieces_only_inside_the_fix(street):
     box = (*ORIGIN, 100.0, 100.0)
-    monkeypatch.setattr(NuScenesMapExplorer, "mask_for_lines", DEVKIT_MASK_FOR_LINES)
-    with pytest.raises(TypeError):
+    original = NuScenesMapExplorer.__dict__["mask_for_lines"]
+    with pytest.raises(TypeError):  # the rasterisers of the fixture left the devkit as it is
         street["devkit"].get_map_mask(box, 0.0, ["lane_divider"], canvas_size=(200, 200))
-    patch_devkit_multilinestring()
-    patch_devkit_multilinestring()  # idempotent
-    assert NuScenesMapExplorer.mask_for_lines is nuscenes_map._mask_for_lines
-    mask = street["devkit"].get_map_mask(box, 0.0, ["lane_divider"], canvas_size=(200, 200))[0]
+    with devkit_line_fix():
+        mask = street["devkit"].get_map_mask(box, 0.0, ["lane_divider"], canvas_size=(200, 200))[0]
+    assert NuScenesMapExplorer.__dict__["mask_for_lines"] is original  # nothing process-wide is left behind
     # Rows are global y (row = 2 * (y + 50)), columns global x; the U's legs run at x = -20 and x = +20.
     legs = mask[120:199]
     assert legs[:, 58:63].any(axis=1).all() and legs[:, 138:143].any(axis=1).all()
@@ -172,7 +170,7 @@ def test_missing_and_unreadable_map_files_name_the_file(tmp_path):
         MapRasterizer(tmp_path, LOCATION)
     with pytest.raises(DataError, match="unknown nuScenes map location"):
         MapRasterizer(tmp_path, "atlantis")
-    with pytest.raises(ValueError, match="drivable_area"):
+    with pytest.raises(ConfigError, match="drivable_area roads: choose from layer, segments"):
         MapRasterizer(tmp_path, LOCATION, drivable_area="roads")
 
 
