@@ -38,17 +38,22 @@ def test_small_cpu_rehearsal_runs_every_item_and_writes_the_json(tmp_path):
     assert {state["status"] for state in results["items"].values()} == {"ok"} and len(results["items"]) == 9
     scans = results["scan"]
     for shape in ("stage1", "mvt"):
-        assert scans[f"{shape}/torch"]["fwd_s"] > 0 and scans[f"{shape}/numba"]["fwd_bwd_s"] > 0
-        assert scans[f"{shape}/numba"]["fwd_bwd_speedup_vs_torch"] > 0
+        torch_row, numba_row = scans[f"{shape}/torch"], scans[f"{shape}/numba"]
+        assert torch_row["repeats"] == torch_row["planned_repeats"]  # no budget given: nothing cut
+        for timing in ("fwd", "fwd_bwd"):  # each ratio is the torch chunked scan's time over this backend's
+            assert numba_row[f"{timing}_speedup_vs_torch"] == pytest.approx(torch_row[f"{timing}_s"]
+                                                                            / numba_row[f"{timing}_s"])
         # y and all 7 gradients of the timed runs, against the chunked torch scan's
         errors = scans[f"{shape}/numba"]["rel_error_vs_torch"]
         assert len(errors) == 8 and max(errors.values()) == scans[f"{shape}/numba"]["max_rel_error_vs_torch"] < 1e-5
     assert all(scans[f"error/{name}"]["max_rel_error"] < 1e-5 for name in ("torch", "numba"))
-    assert results["step"]["step_s"] > 0 and results["step"]["loss_first"] > 0
+    step = results["step"]
+    assert step["steps"] >= 1 and step["input"] == [32, 512] and step["loss_first"] > step["loss_last"] > 0
     assert all(results["agreement"][key] < 1e-6 for key in results["agreement"] if key != "input")
     train = results["train"]
     assert (train["iterations"], train["global_batch"], train["accum_steps"], train["cut"]) == (4, 2, 1, "")
-    assert train["samples_per_s"] > 0 and 0 <= train["wait_share"] < 1
+    assert train["planned_iterations"] == 4 and 0 <= train["wait_share"] < 1
+    assert train["wait_median_s"] <= train["wait_max_s"]
     assert train["tensorboard"] in ("events written", "not installed")
     assert results["scan_backend_default"] == "numba" and len(results["load_average"]) == 2
     assert "torch chunked time / this" in run.stdout and f"wrote {tmp_path / 'gpu_check.json'}" in run.stdout
@@ -78,7 +83,7 @@ def test_a_run_killed_in_an_item_keeps_what_came_before(tmp_path):
     run = run_check("--out", str(tmp_path), "--device", "cpu", "--small", "--items", "step,agreement", plant=plant)
     assert run.returncode == 9
     results = json.loads((tmp_path / "gpu_check.json").read_text())
-    assert results["items"]["step"]["status"] == "ok" and results["step"]["step_s"] > 0
+    assert results["items"]["step"]["status"] == "ok" and results["step"]["loss_first"] > results["step"]["loss_last"]
     assert results["items"]["agreement"]["status"] == "running"
     assert "agreement: start" in run.stdout
 

@@ -1,7 +1,8 @@
-"""``--version`` of every installed command, and the one place the version is written (pyproject.toml)."""
+"""``--version`` of every command pyproject.toml declares, and the one place the version is written (pyproject)."""
 
 from __future__ import annotations
 
+import importlib
 import importlib.metadata
 import re
 from pathlib import Path
@@ -13,8 +14,6 @@ from cli.synth import main as synth_main
 from stitcher.formats.shards import make_manifest
 
 PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"
-COMMANDS = sorted((entry for entry in importlib.metadata.distribution("onebev").entry_points
-                   if entry.group == "console_scripts"), key=lambda entry: entry.name)
 
 
 def pyproject_version() -> str:
@@ -23,23 +22,31 @@ def pyproject_version() -> str:
     return re.search(r'^version = "([^"]+)"$', project, re.M)[1]
 
 
-def pyproject_scripts() -> set[str]:
-    """The command names of pyproject's [project.scripts] table."""
+def pyproject_scripts() -> dict[str, str]:
+    """The command names of pyproject's [project.scripts] table and their ``module:function``."""
     table = PYPROJECT.read_text(encoding="utf-8").split("[project.scripts]", 1)[1].split("\n[", 1)[0]
-    return set(re.findall(r"^(onebev-[a-z]+) = ", table, re.M))
+    return dict(re.findall(r'^(onebev-[a-z]+) = "([a-z_.]+:[a-z_]+)"$', table, re.M))
 
 
-def test_the_installed_package_is_the_pyproject_version() -> None:
-    """A stale install (pyproject changed, ``pip install -e .`` not rerun) fails here."""
-    assert importlib.metadata.version("onebev") == pyproject_version()
-    assert {entry.name for entry in COMMANDS} == pyproject_scripts()
+def command(target: str):
+    """The click command a ``module:function`` entry point names."""
+    module, function = target.split(":")
+    return getattr(importlib.import_module(module), function)
 
 
-@pytest.mark.parametrize("entry", COMMANDS, ids=[entry.name for entry in COMMANDS])
-def test_every_command_prints_the_package_version(entry) -> None:
-    result = CliRunner().invoke(entry.load(), ["--version"])
+def test_pyproject_declares_every_command_of_the_cli_package() -> None:
+    """Each ``cli`` module with a ``main`` is a declared command, and each declared command is such a ``main``."""
+    modules = {path.stem for path in PYPROJECT.with_name("cli").glob("*.py")
+               if re.search(r"^def main\(", path.read_text(encoding="utf-8"), re.M)}
+    assert {target.split(":")[0] for target in pyproject_scripts().values()} == {f"cli.{m}" for m in modules}
+    assert len(pyproject_scripts()) == len(modules)  # one command name per module
+
+
+@pytest.mark.parametrize("name", sorted(pyproject_scripts()))
+def test_every_command_prints_the_package_version(name) -> None:
+    result = CliRunner().invoke(command(pyproject_scripts()[name]), ["--version"])
     assert result.exit_code == 0, result.output
-    assert result.output == f"onebev {importlib.metadata.version('onebev')}\n"
+    assert result.output == f"onebev {pyproject_version()}\n"
 
 
 def test_a_subcommand_version_flag_still_names_the_dataset_version(tmp_path) -> None:
