@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -12,9 +11,12 @@ from cli.errors import BadFlag, OneLineCommand, check_split, user_error
 from cli.progress import ProgressBar
 from cli.version import version_option
 from onebev_model.training import saved_config, train
-from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help
+from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, field_help, resolve
 from stitcher.errors import OneBevError
 from stitcher.reports.preview import learning_chart
+
+_FLAGS = {"preset": "--config"}
+"""The configuration fields whose flag is not the field's name with dashes."""
 
 
 def _override_options(command):
@@ -26,28 +28,23 @@ def _override_options(command):
     return command
 
 
-def _refused(base: TrainConfig, given: dict[str, str]) -> OneBevError | None:
-    """Why ``base`` with the flags ``given`` applied is refused (by the training or the model config), or None."""
-    try:
-        apply_overrides(base, given)
-    except OneBevError as error:
-        return error
-    return None
+def _backbone_override(pretrained: Path | None, from_scratch: bool) -> dict[str, str]:
+    """The ``pretrained_backbone`` override ``--pretrained FILE`` (true) or ``--from-scratch`` (false) gives;
+    none without either, and both are refused."""
+    if pretrained and from_scratch:
+        raise BadFlag("--from-scratch: excludes --pretrained (a backbone is either loaded or random)")
+    return {"pretrained_backbone": str(not from_scratch)} if pretrained or from_scratch else {}
 
 
-def _config_from_flags(base: TrainConfig, given: dict[str, str]) -> TrainConfig:
-    """The run's config; a refused value is a :class:`BadFlag` naming the flag refused on its own (or all)."""
-    problem = _refused(base, given)
-    if problem is None:
-        return apply_overrides(base, given)
-    for name, text in given.items():
-        alone = _refused(base, {name: text})
-        if alone is not None:
-            problem, given = alone, {name: text}
-            break
-    text = str(problem)
-    flags = ", ".join(f"--{name.replace('_', '-')}" for name in given) or "--config"
-    raise BadFlag(text if text.startswith("--") else f"{flags}: {text}")
+def _run_config(preset: str | None, run_dir: Path, resume: bool, overrides: dict[str, str],
+                backbone: dict[str, str]) -> TrainConfig:
+    """The run's configuration: the preset's with the overrides and the backbone choice, or with ``--resume``
+    the saved run's with the overrides (how a run started is history: its weights come from its checkpoint)."""
+    if resume:
+        return apply_overrides(saved_config(run_dir), overrides)
+    if preset is None:
+        raise BadFlag(f"--config: give a preset ({', '.join(PRESETS)}) or --resume")
+    return resolve(preset, {**overrides, **backbone})
 
 
 @click.command(cls=OneLineCommand, context_settings={"max_content_width": 110})
@@ -72,28 +69,17 @@ def main(data: Path, preset: str | None, run_dir: Path, device: str, resume: boo
     Multi-GPU: torchrun --nproc-per-node 4 $(which onebev-train) ... (--batch-size is per GPU; the
     paper presets keep a global batch of 8 by accumulating gradients on fewer GPUs).
     """
-    if pretrained and from_scratch:
-        raise BadFlag("--from-scratch: excludes --pretrained (a backbone is either loaded or random)")
+    backbone = _backbone_override(pretrained, from_scratch)
     given = {name: text for name, text in overrides.items() if text is not None}
     try:
-        if resume:
-            base = saved_config(run_dir)
-        elif preset is None:
-            raise BadFlag(f"--config: give a preset ({', '.join(PRESETS)}) or --resume")
-        elif preset not in PRESETS:
-            raise BadFlag(f"--config {preset}: unknown preset; choose one of {', '.join(PRESETS)}")
-        else:
-            base = PRESETS[preset]
-        cfg = _config_from_flags(base, given)
-        if not resume and (pretrained or from_scratch):
-            cfg = dataclasses.replace(cfg, pretrained_backbone=not from_scratch)
+        cfg = _run_config(preset, run_dir, resume, given, backbone)
         check_split(data, cfg.train_split, "--train-split")
         if cfg.eval_every:
             check_split(data, cfg.val_split, "--val-split")
         summary = train(data, run_dir, cfg, device=device, resume=resume, pretrained=pretrained,
                         reporter=ProgressBar())
     except OneBevError as error:
-        raise user_error(error) from None
+        raise user_error(error, _FLAGS) from None
     if summary:
         click.echo(f"{cfg.val_split} mIoU@max {100 * summary['miou@max']:.1f} after epoch {summary['epoch']} "
                    f"(prior baseline {100 * summary['prior_miou@max']:.1f}); checkpoints in {run_dir}")

@@ -12,17 +12,23 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from stitcher.errors import ConfigError
+
 NORMALIZATIONS = ("imagenet", "reference")
 REFERENCE_POINTS = ("learned", "pillars")
 
 
+def require(config: object, field: str, ok: bool, reason: str) -> None:
+    """Refuse ``config``'s value of ``field`` unless ``ok``: a :class:`ConfigError` naming the field and value."""
+    if not ok:
+        raise ConfigError(field, getattr(config, field), reason)
+
+
 def _pair(value: int | tuple[int, int] | list[int], field: str) -> tuple[int, int]:
     """Accept ``n`` or ``(h, w)`` (a JSON list too) and return ``(h, w)``; reject anything else by name."""
-    if isinstance(value, int):
-        value = (value, value)
-    pair = tuple(value)
+    pair = (value, value) if isinstance(value, int) else tuple(value)
     if len(pair) != 2 or not all(isinstance(v, int) and v > 0 for v in pair):
-        raise ValueError(f"model config: {field} must be a positive int or a pair of them, got {value!r}")
+        raise ConfigError(field, value, "must be a positive int or a pair of them")
     return pair  # type: ignore[return-value]
 
 
@@ -30,7 +36,8 @@ def _pair(value: int | tuple[int, int] | list[int], field: str) -> tuple[int, in
 class ModelConfig:
     """Settings of one OneBEV network (images in, BEV logits out).
 
-    Sizes are in pixels (image), cells (BEV grid) or channels; the BEV grid is row-major, rows first.
+    Sizes are in pixels (image), cells (BEV grid) or channels; the BEV grid is row-major, rows first. A value
+    that cannot describe a network raises :class:`~stitcher.errors.ConfigError` naming its field.
     """
 
     num_classes: int = 6
@@ -107,35 +114,29 @@ class ModelConfig:
         self._validate()
 
     def _validate(self) -> None:
-        if self.reference_points not in REFERENCE_POINTS:
-            raise ValueError(f"model config: reference_points must be one of {REFERENCE_POINTS}, "
-                             f"got {self.reference_points!r}")
-        if self.bev_range_m <= 0 or self.camera_height_m <= 0:
-            raise ValueError("model config: bev_range_m and camera_height_m must be positive")
-        if self.normalization not in NORMALIZATIONS:
-            raise ValueError(f"model config: normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
-        if len(self.pixel_mean) != 3 or len(self.pixel_std) != 3 or min(self.pixel_std) <= 0:
-            raise ValueError("model config: pixel_mean/pixel_std need 3 values, std > 0")
-        positive = ("num_classes", "patch_size", "backbone_dim", "d_state", "d_conv", "embed_dims", "neck_hidden",
-                    "sampling_locations", "mvt_layers", "mvt_depth")
+        """Refuse the first field whose value cannot describe a network (a :class:`ConfigError` naming it)."""
+        require(self, "normalization", self.normalization in NORMALIZATIONS,
+                f"must be one of {', '.join(NORMALIZATIONS)}")
+        for name in ("pixel_mean", "pixel_std"):
+            require(self, name, len(getattr(self, name)) == 3, "needs 3 values, one per RGB channel")
+        require(self, "pixel_std", min(self.pixel_std) > 0, "every value must be positive")
+        positive = ("num_classes", "patch_size", "backbone_dim", "d_state", "ssm_ratio", "d_conv", "embed_dims",
+                    "neck_hidden", "sampling_locations", "bev_range_m", "camera_height_m", "mvt_layers", "mvt_depth",
+                    "mvt_ssm_ratio")
         for name in positive:
-            if getattr(self, name) <= 0:
-                raise ValueError(f"model config: {name} must be positive, got {getattr(self, name)!r}")
-        if not self.depths or min(self.depths) <= 0:
-            raise ValueError(f"model config: depths must be positive ints, got {self.depths!r}")
-        if not self.neck_levels or not all(0 <= i < len(self.depths) for i in self.neck_levels):
-            raise ValueError(f"model config: neck_levels {self.neck_levels!r} must index the {len(self.depths)} stages")
-        if self.embed_dims % 4:
-            # The sine encoding splits channels into (y, x) halves of interleaved (sin, cos) pairs.
-            raise ValueError(f"model config: embed_dims must be a multiple of 4, got {self.embed_dims}")
-        if self.dt_rank is not None and self.dt_rank <= 0:
-            raise ValueError(f"model config: dt_rank must be positive or None, got {self.dt_rank!r}")
-        if self.ssm_ratio <= 0 or self.mvt_ssm_ratio <= 0:
-            raise ValueError("model config: ssm_ratio and mvt_ssm_ratio must be positive")
-        if not 0 <= self.drop_path_rate < 1 or not 0 <= self.mvt_drop_path_rate < 1:
-            raise ValueError("model config: drop path rates must lie in [0, 1)")
-        if not self.head_channels or min(self.head_channels) <= 0:
-            raise ValueError(f"model config: head_channels must be positive ints, got {self.head_channels!r}")
+            require(self, name, getattr(self, name) > 0, "must be positive")
+        require(self, "dt_rank", self.dt_rank is None or self.dt_rank > 0, "must be positive or None")
+        for name in ("drop_path_rate", "mvt_drop_path_rate"):
+            require(self, name, 0 <= getattr(self, name) < 1, "must lie in [0, 1)")
+        for name in ("depths", "head_channels"):
+            require(self, name, bool(getattr(self, name)) and min(getattr(self, name)) > 0, "must be positive ints")
+        stages = range(len(self.depths))
+        require(self, "neck_levels", bool(self.neck_levels) and all(i in stages for i in self.neck_levels),
+                f"must index the {len(self.depths)} backbone stages")
+        # The sine encoding splits channels into (y, x) halves of interleaved (sin, cos) pairs.
+        require(self, "embed_dims", self.embed_dims % 4 == 0, "must be a multiple of 4")
+        require(self, "reference_points", self.reference_points in REFERENCE_POINTS,
+                f"must be one of {', '.join(REFERENCE_POINTS)}")
 
     @property
     def stage_dims(self) -> tuple[int, ...]:
@@ -182,9 +183,10 @@ def list_presets() -> tuple[str, ...]:
 
 
 def preset_config(name: str, **overrides: Any) -> ModelConfig:
-    """The preset ``name`` with some fields replaced; an unknown preset or field raises naming it."""
+    """The preset ``name`` with some fields replaced; an unknown preset (a :class:`ConfigError` on
+    ``model_preset``) or field (a ``TypeError``, as for any unknown keyword) raises naming it."""
     if name not in _PRESETS:
-        raise ValueError(f"unknown model preset {name!r}; choose one of {', '.join(_PRESETS)}")
+        raise ConfigError("model_preset", name, f"unknown model preset; choose one of {', '.join(_PRESETS)}")
     fields = {f.name for f in dataclasses.fields(ModelConfig)}
     unknown = sorted(set(overrides) - fields)
     if unknown:

@@ -3,8 +3,10 @@
 A :class:`TrainConfig` is the whole resolved choice of a run: the training schedule and the complete
 :class:`~onebev_model.model_config.ModelConfig` of the network (input size, normalisation, stochastic depth
 and classes included), so that one object is written to ``RUN/config.json`` and into every checkpoint, and
-eval, predict and resume read it back from there. Command-line overrides are applied by one function,
-:func:`apply_overrides`, to the training fields and to the few model fields that have a flag.
+eval, predict and resume read it back from there. Overrides (field name -> command-line text) are parsed and
+applied by one function, :func:`apply_overrides`, to the training fields and to the few model fields in
+:data:`MODEL_OPTIONS`; :func:`resolve` looks a preset up and applies them. Every refused value is a
+:class:`~stitcher.errors.ConfigError` naming its field.
 
 The paper presets reproduce the authors' released schedules (spec/model.md section 1.7): AdamW,
 linear warm-up from 0.1x then cosine to 0, per optimiser step, 50 epochs, input 180x3200, and their
@@ -21,10 +23,11 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from onebev_model.model_config import ModelConfig, preset_config
-from stitcher.errors import OneBevError
+from onebev_model.model_config import ModelConfig, preset_config, require
+from stitcher.errors import ConfigError
 
 AMP_MODES = ("bf16", "fp16", "off")
 
@@ -34,10 +37,13 @@ MODEL_OPTIONS: dict[str, str] = {
     "drop_path_rate": "backbone stochastic depth rate",
     "reference_points": "where the view transformation's reference points start: learned or pillars",
 }
-"""The :class:`ModelConfig` fields that have a command-line flag (``--input-size``, ...), with its help."""
+"""The :class:`ModelConfig` fields an override can set (each has a command-line flag), with their help."""
 
-_RENAMED_FLAGS = {"model_preset": "model"}
-"""TrainConfig field -> flag name where they differ (``--model`` is the 0.1 flag)."""
+_AT_LEAST: dict[str, int] = {"epochs": 1, "batch_size": 1, "global_batch": 1, "eval_batch_size": 1, "accum_steps": 1,
+                             "warmup_epochs": 0, "cosine_epochs": 0, "grad_clip": 0, "num_workers": 0, "eval_every": 0}
+"""The smallest value each numeric :class:`TrainConfig` field accepts."""
+_UNSET_ALLOWED = ("global_batch", "accum_steps")
+"""The fields of :data:`_AT_LEAST` that may also be None (unset)."""
 
 
 def _help(text: str) -> dict[str, str]:
@@ -48,7 +54,7 @@ def _help(text: str) -> dict[str, str]:
 class TrainConfig:
     """Every choice of a training run, the network's included; written to ``RUN/config.json`` and each checkpoint."""
 
-    model_preset: str = field(metadata=_help("model preset the network starts from (flag --model)"))
+    model_preset: str = field(metadata=_help("model preset the network starts from"))
     model: ModelConfig = field()
     """The network; its :data:`MODEL_OPTIONS` fields have flags, ``num_classes`` follows the data set."""
     epochs: int = field(metadata=_help("training epochs"))
@@ -81,26 +87,22 @@ class TrainConfig:
         default=True, metadata=_help("keep RUN/best.pt by val mIoU (false: val is only scored, a held-out curve)")
     )
     pretrained_backbone: bool = False
-    """The run starts from ImageNet VMamba-T weights: training then needs ``--pretrained FILE``
-    (``--from-scratch`` sets this False, and the record says so)."""
+    """The run starts from ImageNet VMamba-T weights, so training needs that file; False: a random backbone.
+    An override like the others, without a flag of its own (the CLI's ``--pretrained FILE`` sets it true,
+    ``--from-scratch`` false)."""
 
     def __post_init__(self) -> None:
-        problems = []
-        optional = [count for count in (self.accum_steps, self.global_batch) if count is not None]
-        if min(self.epochs, self.batch_size, self.eval_batch_size, *optional) < 1:
-            problems.append("epochs, batch-size, global-batch, eval-batch-size and accum-steps must be >= 1")
+        """Refuse the first field whose value cannot run (a :class:`ConfigError` naming it)."""
         if not isinstance(self.model, ModelConfig):
-            problems.append(f"model must be a ModelConfig, got {type(self.model).__name__}")
-        elif self.shift_augment and self.model.input_size[1] % 4:
-            problems.append(f"shift-augment needs an input width divisible by 4, got {self.model.input_size[1]}")
-        if self.lr <= 0 or self.warmup_epochs < 0 or self.cosine_epochs < 0 or not 0 < self.warmup_factor <= 1:
-            problems.append("lr > 0, warmup-epochs >= 0, cosine-epochs >= 0 and 0 < warmup-factor <= 1 required")
-        if self.amp not in AMP_MODES:
-            problems.append(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
-        if self.num_workers < 0 or self.eval_every < 0 or self.grad_clip < 0:
-            problems.append("num-workers, eval-every and grad-clip must be >= 0")
-        if problems:
-            raise OneBevError("invalid training config: " + "; ".join(problems))
+            raise ConfigError("model", type(self.model).__name__, "must be a ModelConfig")
+        for name, least in _AT_LEAST.items():
+            value = getattr(self, name)
+            require(self, name, (value is None and name in _UNSET_ALLOWED) or value >= least, f"must be >= {least}")
+        require(self, "lr", self.lr > 0, "must be > 0")
+        require(self, "warmup_factor", 0 < self.warmup_factor <= 1, "must lie in (0, 1]")
+        require(self, "amp", self.amp in AMP_MODES, f"must be one of {', '.join(AMP_MODES)}")
+        require(self, "shift_augment", not self.shift_augment or self.model.input_size[1] % 4 == 0,
+                f"needs an input width divisible by 4, got {self.model.input_size[1]}")
 
     def to_dict(self) -> dict[str, typing.Any]:
         """JSON-able view (tuples become lists once through JSON); ``model`` is the model config's dict."""
@@ -129,8 +131,8 @@ class TrainConfig:
             return 1
         per_micro_step = self.batch_size * world_size
         if self.global_batch % per_micro_step:
-            raise OneBevError(f"--global-batch {self.global_batch} is not a multiple of --batch-size {self.batch_size} "
-                              f"x {world_size} process(es); change one of them or set --accum-steps")
+            raise ConfigError("global_batch", self.global_batch, f"not a multiple of batch_size {self.batch_size} x "
+                              f"{world_size} process(es); change one of them or set accum_steps")
         return self.global_batch // per_micro_step
 
     def for_classes(self, num_classes: int) -> TrainConfig:
@@ -144,8 +146,8 @@ class TrainConfig:
         if self.model.reference_points != "pillars":
             return self
         if not xmax == -xmin == ymax == -ymin > 0:
-            raise OneBevError(f"reference-points pillars needs a square BEV grid centred on the ego, the data's "
-                              f"range is {list(range_m)} m")
+            raise ConfigError("reference_points", self.model.reference_points,
+                              f"needs a square BEV grid centred on the ego, the data's range is {list(range_m)} m")
         return dataclasses.replace(self, model=dataclasses.replace(self.model, bev_range_m=xmax))
 
 
@@ -181,28 +183,24 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
-def _flag_fields() -> dict[str, dataclasses.Field]:
-    """Flag name (underscores for dashes) -> the TrainConfig field it sets, for every field with help text."""
-    return {_RENAMED_FLAGS.get(f.name, f.name): f for f in dataclasses.fields(TrainConfig) if "help" in f.metadata}
-
-
 def field_help() -> dict[str, str]:
-    """Help text of every override: the training fields, ``model`` (the model preset) and :data:`MODEL_OPTIONS`."""
-    helps = {flag: f.metadata["help"] for flag, f in _flag_fields().items()}
+    """Help text of every override with a flag of its own name: the training fields that have help text
+    (``model_preset`` included; the CLI sets ``pretrained_backbone`` by two flags of its own) and
+    :data:`MODEL_OPTIONS`."""
+    helps = {f.name: f.metadata["help"] for f in dataclasses.fields(TrainConfig) if "help" in f.metadata}
     return {**helps, **{name: f"{text} (default: the model preset's)" for name, text in MODEL_OPTIONS.items()}}
 
 
 def parse_value(name: str, text: str) -> typing.Any:
-    """Parse one override's command-line text (``180x3200``, ``0.9,0.999``, ``true``) to its field's type."""
-    if name in MODEL_OPTIONS:
-        kind = typing.get_type_hints(ModelConfig)[name]
-    elif name in _flag_fields():
-        kind = typing.get_type_hints(TrainConfig)[_flag_fields()[name].name]
-    else:
-        raise OneBevError(f"unknown training config field {name!r}")
+    """Parse the command-line text (``180x3200``, ``0.9,0.999``, ``true``) of an override of the field ``name``
+    (a :class:`TrainConfig` field but ``model``, or one of :data:`MODEL_OPTIONS`) to the field's type."""
+    hints = typing.get_type_hints(ModelConfig if name in MODEL_OPTIONS else TrainConfig)
+    if name == "model" or name not in hints:
+        raise ConfigError(name, text, "not a training field or one of the model options")
+    kind = hints[name]
     optional = [arg for arg in typing.get_args(kind) if arg is not type(None)]
     if typing.get_origin(kind) is types.UnionType and len(optional) == 1:
-        kind = optional[0]  # "X | None": the flag gives an X
+        kind = optional[0]  # "X | None": the text gives an X
     try:
         if kind == tuple[int, int]:
             height, width = text.lower().split("x")
@@ -216,29 +214,41 @@ def parse_value(name: str, text: str) -> typing.Any:
             return text.lower() in ("true", "1", "yes")
         return kind(text)
     except ValueError:
-        raise OneBevError(f"--{name.replace('_', '-')}: cannot read {text!r} as {kind}") from None
+        raise ConfigError(name, text, f"cannot read as {kind.__name__ if isinstance(kind, type) else kind}") from None
 
 
-def apply_overrides(cfg: TrainConfig, overrides: dict[str, str] | None) -> TrainConfig:
-    """``cfg`` with some choices replaced by parsed command-line text (flag name -> text): training fields,
-    the model preset (``model``: the network restarts from that preset, keeping this run's values of the
-    :data:`MODEL_OPTIONS` fields) and the :data:`MODEL_OPTIONS` fields of the network."""
-    parsed = {name: parse_value(name, text) for name, text in (overrides or {}).items()}
-    model_fields = {name: parsed.pop(name) for name in MODEL_OPTIONS if name in parsed}
-    training = {_flag_fields()[name].name: value for name, value in parsed.items()}
-    preset = training.pop("model_preset", cfg.model_preset)
+def apply_overrides(cfg: TrainConfig, overrides: Mapping[str, str] | None) -> TrainConfig:
+    """``cfg`` with some fields replaced by parsed command-line text (field name -> text): training fields,
+    the model preset (``model_preset``: the network restarts from that preset, keeping this run's values of the
+    :data:`MODEL_OPTIONS` fields) and the :data:`MODEL_OPTIONS` fields of the network.
+
+    Each value is parsed once and checked once, by the config its field belongs to; the first refused one
+    raises a :class:`ConfigError` naming its field, with the text as given.
+    """
+    texts = dict(overrides or {})
     try:
-        model = cfg.model
-        if preset != cfg.model_preset:
-            model = preset_config(preset, **{name: getattr(cfg.model, name) for name in MODEL_OPTIONS})
-        model = dataclasses.replace(model, **model_fields)
-    except ValueError as error:  # the model config's own checks, or an unknown model preset
-        raise OneBevError(f"invalid training config: {error}") from None
-    return dataclasses.replace(cfg, model_preset=preset, model=model, **training)
+        return _replaced(cfg, {name: parse_value(name, text) for name, text in texts.items()})
+    except ConfigError as error:
+        if error.field in texts:
+            raise ConfigError(error.field, texts[error.field], error.reason) from None
+        raise
 
 
-def resolve(preset: str, overrides: dict[str, str] | None = None) -> TrainConfig:
-    """The named preset with ``overrides`` applied."""
+def _replaced(cfg: TrainConfig, values: dict[str, typing.Any]) -> TrainConfig:
+    """``cfg`` with the parsed override ``values``, the network built once (see :func:`apply_overrides`)."""
+    model_fields = {name: values.pop(name) for name in MODEL_OPTIONS if name in values}
+    preset = values.get("model_preset", cfg.model_preset)
+    if preset == cfg.model_preset:
+        model = dataclasses.replace(cfg.model, **model_fields)
+    else:
+        kept = {name: getattr(cfg.model, name) for name in MODEL_OPTIONS}
+        model = preset_config(preset, **{**kept, **model_fields})
+    return dataclasses.replace(cfg, model=model, **values)
+
+
+def resolve(preset: str, overrides: Mapping[str, str] | None = None) -> TrainConfig:
+    """The training preset named ``preset`` (a :class:`ConfigError` on ``preset`` if there is none) with
+    ``overrides`` applied by :func:`apply_overrides`."""
     if preset not in PRESETS:
-        raise OneBevError(f"--config: unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        raise ConfigError("preset", preset, f"unknown preset; choose one of {', '.join(PRESETS)}")
     return apply_overrides(PRESETS[preset], overrides)

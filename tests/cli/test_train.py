@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import json
 import math
 import re
@@ -25,9 +26,11 @@ from click.testing import CliRunner
 
 from cli.eval import main as eval_main
 from cli.predict import main as predict_main
+from cli.summary import main as summary_main
 from cli.train import draw_learning_curve, main as train_main
-from onebev_model import OneBEV
+from onebev_model import OneBEV, list_presets
 from onebev_model.checkpointing import checkpoint_config
+from onebev_model.model_config import preset_config
 from onebev_model.training import TrainingDiverged, WarmupCosine, open_tensorboard, train
 from onebev_model.training_config import PRESETS, TrainConfig, parse_value, resolve
 from stitcher.errors import OneBevError
@@ -88,7 +91,7 @@ def test_overrides_are_parsed_and_checked():
                                    "lr": "1e-4"})
     assert (cfg.model.input_size, cfg.betas, cfg.mirror_augment, cfg.lr) == ((90, 1600), (0.8, 0.9), True, 1e-4)
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    with pytest.raises(OneBevError, match="--input-size"):
+    with pytest.raises(OneBevError, match="^input_size big: cannot read as tuple"):
         parse_value("input_size", "big")
     with pytest.raises(OneBevError, match="amp"):
         resolve("tiny", {"amp": "fp8"})
@@ -155,6 +158,69 @@ def test_train_command_errors_are_one_line(toy, tmp_path):
     assert all(len(r.output.strip().splitlines()) == 1 for r in (unknown, nothing, no_checkpoint, bad_data))
 
 
+SPLITS = {"train_split": "mini_train", "val_split": "mini_val"}
+SPLIT_FLAGS = ["--train-split", "mini_train", "--val-split", "mini_val"]
+PAPER_RUN = dataclasses.replace(PRESETS["nuscenes-360"], **SPLITS)
+SCRATCH_RUN = dataclasses.replace(PAPER_RUN, pretrained_backbone=False)
+
+
+@pytest.mark.parametrize(("flags", "saved", "expected", "pretrained"), [
+    (["--config", "tiny"], None, PRESETS["tiny"], None),
+    (["--config", "tiny", "--pretrained", "w.pth"], None,
+     dataclasses.replace(PRESETS["tiny"], pretrained_backbone=True), "w.pth"),
+    (["--config", "nuscenes-360", "--pretrained", "w.pth", *SPLIT_FLAGS], None, PAPER_RUN, "w.pth"),
+    (["--config", "nuscenes-360", "--from-scratch", "--lr", "1e-4", "--model-preset", "onebev-tiny", "--input-size",
+      "32x512", *SPLIT_FLAGS], None,
+     dataclasses.replace(SCRATCH_RUN, lr=1e-4, model_preset="onebev-tiny",
+                         model=preset_config("onebev-tiny", input_size=(32, 512), reference_points="learned",
+                                             drop_path_rate=0.1)), None),  # the run's model options stay
+    (["--config", "deepaccident-360", "--from-scratch", "--normalization", "reference", "--betas", "0.8,0.9",
+      "--mirror-augment", "yes", "--global-batch", "4", "--keep-best", "false", *SPLIT_FLAGS], None,
+     dataclasses.replace(PRESETS["deepaccident-360"], **SPLITS, pretrained_backbone=False, betas=(0.8, 0.9),
+                         mirror_augment=True, global_batch=4, keep_best=False,
+                         model=preset_config("onebev-deepaccident", normalization="reference")), None),
+    # A resumed run keeps its saved configuration and how it started: --config and the backbone flags do nothing.
+    (["--resume", "--epochs", "60", "--from-scratch"], PAPER_RUN, dataclasses.replace(PAPER_RUN, epochs=60), None),
+    (["--resume", "--config", "tiny", "--pretrained", "w.pth"], SCRATCH_RUN, SCRATCH_RUN, "w.pth"),
+    (["--resume", "--model-preset", "onebev-deepaccident"], PAPER_RUN,
+     dataclasses.replace(PAPER_RUN, model_preset="onebev-deepaccident", model=preset_config("onebev-deepaccident")),
+     None),
+])
+def test_flags_give_the_run_config_they_always_gave(toy, tmp_path, monkeypatch, flags, saved, expected, pretrained):
+    """The TrainConfig (so config.json and the checkpoints, byte for byte) of a command line, training stubbed."""
+    runs = []
+    monkeypatch.setattr("cli.train.train", lambda data, run_dir, cfg, **options: runs.append((cfg, options)) or {})
+    monkeypatch.setattr("cli.train.saved_config", lambda run_dir: saved)
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(train_main, ["--data", str(toy), "--out", "run", *flags])
+    assert result.exit_code == 0, result.output
+    [(cfg, options)] = runs
+    assert json.dumps(cfg.to_dict()) == json.dumps(expected.to_dict()) and cfg == expected
+    assert options["resume"] == ("--resume" in flags) and options["pretrained"] == (pretrained and Path(pretrained))
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--config", "big"], "--config big: unknown preset; choose one of nuscenes-360, deepaccident-360, tiny"),
+    (["--config", "tiny", "--epochs", "0", "--lr", "0"], "--epochs 0: must be >= 1"),
+    (["--config", "tiny", "--input-size", "64x1022", "--shift-augment", "true"],
+     "--shift-augment true: needs an input width divisible by 4, got 1022"),
+    (["--config", "tiny", "--input-size", "big"], "--input-size big: cannot read as tuple[int, int]"),
+    (["--config", "tiny", "--model-preset", "onebev-huge"],
+     "--model-preset onebev-huge: unknown model preset; choose one of " + ", ".join(list_presets())),
+    (["--config", "tiny", "--model", "onebev-tiny"],  # the 0.1 flag: gone, click points at its new name
+     "No such option '--model'. (Did you mean one of: '--help', '--model-preset'?)"),
+])
+def test_a_refused_flag_is_named_alone(toy, tmp_path, flags, message):
+    result = CliRunner().invoke(train_main, ["--data", str(toy), "--out", str(tmp_path / "run"), *flags])
+    assert (result.exit_code, result.output) == (2, f"Error: {message}\n") and not (tmp_path / "run").exists()
+
+
+def test_summary_command_prints_the_table():
+    result = CliRunner().invoke(summary_main, ["onebev-deepaccident"])
+    assert result.exit_code == 0, result.output
+    assert "view_transform" in result.output and result.output.rstrip().endswith("31,030,225")
+
+
 def test_paper_presets_refuse_to_start_without_a_backbone_choice(toy, tmp_path):
     runner = CliRunner()
     run = tmp_path / "run"
@@ -171,7 +237,7 @@ def test_paper_presets_refuse_to_start_without_a_backbone_choice(toy, tmp_path):
 
 def test_from_scratch_paper_run_accumulates_to_the_global_batch_and_says_so(toy, tmp_path):
     """The paper preset (global batch 8, 2 per process) on one process: 4 micro-steps per optimiser step."""
-    options = ["--model", "onebev-tiny", "--input-size", "32x512", "--epochs", "1", "--eval-every", "0",
+    options = ["--model-preset", "onebev-tiny", "--input-size", "32x512", "--epochs", "1", "--eval-every", "0",
                "--num-workers", "0", "--train-split", "mini_train"]
     result = CliRunner().invoke(train_main, ["--data", str(toy), "--config", "nuscenes-360", "--out", str(tmp_path),
                                              "--from-scratch", "--device", "cpu", *options])

@@ -8,12 +8,11 @@ from unittest import mock
 
 import pytest
 import torch
-from click.testing import CliRunner
 
 import onebev_model.ss2d
-from cli.summary import main as summary_main
 from onebev_model import ModelConfig, OneBEV, build_model, list_presets
 from onebev_model.summary import count_parameters, format_table, parameter_table
+from stitcher.errors import ConfigError
 
 # Spec section 3, counted on the authors' architecture.
 NUSCENES_SPLIT = {"backbone": 22_125_792, "neck": 443_264, "view_transform": 7_534_832, "head": 925_798}
@@ -70,12 +69,6 @@ def test_summary_table_subcomponents_add_up():
     assert "31,029,686" in format_table(rows)
 
 
-def test_summary_command_prints_the_table():
-    result = CliRunner().invoke(summary_main, ["onebev-deepaccident"])
-    assert result.exit_code == 0, result.output
-    assert "view_transform" in result.output and result.output.rstrip().endswith("31,030,225")
-
-
 @pytest.mark.parametrize("name", ["onebev-nuscenes", "onebev-tiny"])
 def test_config_round_trips_through_json(name):
     model = _on_meta(name)
@@ -90,12 +83,21 @@ def test_config_round_trips_through_json(name):
 def test_unknown_field_and_preset_are_named():
     with pytest.raises(TypeError, match="bev_sise"):
         build_model("onebev-tiny", bev_sise=50)
-    with pytest.raises(ValueError, match="onebev-huge"):
+    with pytest.raises(ConfigError, match="^model_preset onebev-huge: unknown model preset; choose one of onebev-"):
         build_model("onebev-huge")
-    with pytest.raises(ValueError, match="normalization"):
-        build_model("onebev-tiny", normalization="bgr")
-    with pytest.raises(ValueError, match="neck_levels"):
-        build_model("onebev-tiny", neck_levels=(1, 4))
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("normalization", "bgr"), ("neck_levels", (1, 4)), ("input_size", (0, 512)), ("output_size", (1, 2, 3)),
+    ("pixel_mean", (0.5, 0.5)), ("pixel_std", (0.2, 0.0, 0.2)), ("bev_range_m", 0.0), ("camera_height_m", -1.0),
+    ("embed_dims", 30), ("dt_rank", 0), ("mvt_ssm_ratio", 0.0), ("drop_path_rate", 1.0), ("mvt_drop_path_rate", -0.1),
+    ("depths", ()), ("head_channels", (32, 0)), ("reference_points", "grid"), ("num_classes", 0),
+])
+def test_a_refused_value_is_a_config_error_naming_its_field(field, value):
+    with pytest.raises(ConfigError) as raised:
+        ModelConfig(**{field: value})
+    assert isinstance(raised.value, ValueError) and raised.value.field == field
+    assert str(raised.value).startswith(f"{field} ") and "--" not in raised.value.reason
 
 
 def test_int_bev_size_means_square_grid():

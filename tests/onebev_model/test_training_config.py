@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 
 from onebev_model.model_config import preset_config
 from onebev_model.training_config import MODEL_OPTIONS, PRESETS, TrainConfig, apply_overrides, field_help, resolve
-from stitcher.errors import OneBevError
+from stitcher.errors import ConfigError
 
 # RUN/config.json "train" of a 0.1 run (`tiny` with the test suite's toy options), as 0.1 wrote it.
 V01_TRAIN = {"model": "onebev-tiny", "input_size": [32, 512], "epochs": 3, "lr": 0.005, "warmup_epochs": 0.0,
@@ -35,27 +35,55 @@ def test_model_flags_set_the_network_and_training_flags_the_rest():
     assert cfg.lr == 1e-4 and cfg.model_preset == "onebev-nuscenes"
     untouched = {f.name for f in dataclasses.fields(cfg.model)} - set(MODEL_OPTIONS)
     assert all(getattr(cfg.model, name) == getattr(PRESETS["nuscenes-360"].model, name) for name in untouched)
-    assert set(MODEL_OPTIONS) < set(field_help()) and "model" in field_help() and "model_preset" not in field_help()
+    assert set(MODEL_OPTIONS) < set(field_help()) and "model_preset" in field_help()
+    assert not {"model", "pretrained_backbone"} & set(field_help())  # the network as a whole; two flags of its own
 
 
 def test_another_model_preset_keeps_the_runs_model_options():
-    cfg = resolve("tiny", {"model": "onebev-deepaccident", "input_size": "32x512"})
+    cfg = resolve("tiny", {"model_preset": "onebev-deepaccident", "input_size": "32x512"})
     assert cfg.model_preset == "onebev-deepaccident"
     assert cfg.model == preset_config("onebev-deepaccident", input_size=(32, 512), drop_path_rate=0.0,
                                       reference_points="pillars")  # tiny's, a model option
 
 
-def test_bad_model_values_are_refused_when_resolved():
-    with pytest.raises(OneBevError, match="normalization"):
-        resolve("tiny", {"normalization": "bgr"})
-    with pytest.raises(OneBevError, match="drop path"):
-        resolve("tiny", {"drop_path_rate": "1.5"})
-    with pytest.raises(OneBevError, match="input_size"):
-        resolve("tiny", {"input_size": "0x512"})
-    with pytest.raises(OneBevError, match="onebev-huge"):
-        resolve("tiny", {"model": "onebev-huge"})
-    with pytest.raises(OneBevError, match="shift-augment"):
-        resolve("tiny", {"input_size": "64x1022", "shift_augment": "true"})
+@pytest.mark.parametrize(("overrides", "refused"), [
+    ({"normalization": "bgr"}, "normalization bgr: must be one of imagenet, reference"),
+    ({"drop_path_rate": "1.5"}, "drop_path_rate 1.5: must lie in [0, 1)"),
+    ({"input_size": "0x512", "lr": "1e-4"}, "input_size 0x512: must be a positive int or a pair of them"),
+    ({"input_size": "big"}, "input_size big: cannot read as tuple[int, int]"),
+    ({"model_preset": "onebev-huge"},
+     "model_preset onebev-huge: unknown model preset; choose one of onebev-nuscenes, onebev-deepaccident, onebev-tiny"),
+    ({"input_size": "64x1022", "shift_augment": "yes"},
+     "shift_augment yes: needs an input width divisible by 4, got 1022"),
+    ({"epochs": "0", "lr": "0"}, "epochs 0: must be >= 1"),  # the first refused field, alone
+    ({"lr": "0"}, "lr 0: must be > 0"),
+    ({"accum_steps": "0"}, "accum_steps 0: must be >= 1"),
+    ({"cosine_epochs": "-1"}, "cosine_epochs -1: must be >= 0"),
+    ({"warmup_factor": "0"}, "warmup_factor 0: must lie in (0, 1]"),
+    ({"amp": "fp8"}, "amp fp8: must be one of bf16, fp16, off"),
+    ({"num_workers": "-1"}, "num_workers -1: must be >= 0"),
+    ({"keep_best": "maybe"}, "keep_best maybe: cannot read as bool"),
+    ({"epochs": "1.5"}, "epochs 1.5: cannot read as int"),
+    ({"model": "onebev-tiny"}, "model onebev-tiny: not a training field or one of the model options"),
+])
+def test_a_refused_override_names_its_field_and_the_text_given(overrides, refused):
+    with pytest.raises(ConfigError) as raised:
+        resolve("tiny", overrides)
+    assert str(raised.value) == refused and raised.value.field in overrides
+    assert "--" not in raised.value.reason
+
+
+def test_an_unknown_preset_is_refused_naming_the_preset_field():
+    with pytest.raises(ConfigError) as raised:
+        resolve("imagenet")
+    assert (raised.value.field, raised.value.value) == ("preset", "imagenet")
+    assert raised.value.reason == "unknown preset; choose one of nuscenes-360, deepaccident-360, tiny"
+
+
+def test_the_backbone_start_is_an_override_like_the_others():
+    assert resolve("nuscenes-360", {"pretrained_backbone": "False"}) == dataclasses.replace(
+        PRESETS["nuscenes-360"], pretrained_backbone=False)
+    assert resolve("tiny", {"pretrained_backbone": "True"}).pretrained_backbone is True
 
 
 @settings(max_examples=25, deadline=None)
@@ -85,12 +113,12 @@ def test_paper_presets_keep_the_global_batch_of_8_whatever_the_gpu_count():
         cfg = PRESETS[name]
         assert (cfg.global_batch, cfg.batch_size, cfg.accum_steps, cfg.pretrained_backbone) == (8, 2, None, True)
         assert [cfg.accumulation(gpus) for gpus in (1, 2, 4)] == [4, 2, 1]
-        with pytest.raises(OneBevError, match="--global-batch 8 is not a multiple of --batch-size 2 x 3"):
+        with pytest.raises(ConfigError, match=r"^global_batch 8: not a multiple of batch_size 2 x 3 process\(es\)"):
             cfg.accumulation(3)
     assert resolve("nuscenes-360", {"accum_steps": "3"}).accumulation(4) == 3  # an explicit choice wins
     assert resolve("nuscenes-360", {"batch_size": "1"}).accumulation(1) == 8
     assert PRESETS["tiny"].global_batch is None and PRESETS["tiny"].accumulation(2) == 1
-    with pytest.raises(OneBevError, match="global-batch"):
+    with pytest.raises(ConfigError, match="^global_batch 0: must be >= 1"):
         resolve("tiny", {"global_batch": "0"})
 
 
@@ -106,5 +134,5 @@ def test_the_pillar_geometry_follows_the_data_grid():
     assert cfg.for_grid([-48.0, 48.0, -48.0, 48.0]).model.bev_range_m == 48.0
     learned = resolve("tiny", {"reference_points": "learned"})
     assert learned.for_grid([-30, 40, 0, 10]) == learned  # no geometry to follow
-    with pytest.raises(OneBevError, match="square BEV grid centred"):
+    with pytest.raises(ConfigError, match="^reference_points pillars: needs a square BEV grid centred"):
         cfg.for_grid([-30, 40, 0, 10])
