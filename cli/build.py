@@ -1,33 +1,29 @@
 """``onebev-build``: build a OneBEV benchmark (panorama + BEV label shards) from a public dataset.
 
 One pipeline (``stitcher.build``) serves every dataset; each subcommand only constructs its data
-source. The options shared by all datasets are declared once, in :func:`build_options`.
+source. The options shared by all datasets are declared once, in :func:`build_options`, and parsed once,
+by :func:`build_from_flags`, into the typed :class:`BuildOptions` that :func:`build_dataset` builds with
+(``onebev-import dataset`` builds with it too).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import click
 
-from cli.errors import BadFlag, OneLineGroup, user_error
+from cli.errors import OneLineGroup, user_error
 from cli.progress import ProgressBar
 from cli.version import version_option
-from stitcher.build import (CODECS, BuildEstimate, BuildOptions, BuildSummary, Part, PreparedBuild, check_free_space,
-                            estimate_build, format_bytes, free_bytes, prepare_build, run_build, write_manifest_only)
-from stitcher.classes import DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS
+from stitcher.build import (CODECS, BuildEstimate, BuildOptions, BuildSummary, Part, PreparedBuild, available_cores,
+                            check_free_space, estimate_build, format_bytes, free_bytes, prepare_build, run_build,
+                            write_manifest_only)
+from stitcher.classes import CLASS_SETS, DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS
 from stitcher.errors import OneBevError
 from stitcher.sources.base import DataSource
 from stitcher.stitching.camera_subset import CameraSubset
 from stitcher.stitching.geometry import DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, Geometry, resolve
-
-
-def _parse_part(ctx: click.Context, param: click.Parameter, value: str) -> Part:
-    try:
-        return Part.parse(value)
-    except OneBevError as error:
-        raise click.BadParameter(str(error)) from None
 
 
 def build_options(command: Callable) -> Callable:
@@ -59,7 +55,7 @@ def build_options(command: Callable) -> Callable:
                      help="Only the first N frames of each split (a quick look)."),
         click.option("--skip-bad", is_flag=True,
                      help="Skip frames with a missing or corrupt input (listed in the manifest's 'skipped')."),
-        click.option("--part", default="0/1", show_default=True, callback=_parse_part, metavar="I/N",
+        click.option("--part", default="0/1", show_default=True, metavar="I/N",
                      help="Build only the shards whose plan position is I mod N (0-based I), e.g. "
                           "--part $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT."),
         click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -82,6 +78,11 @@ def plan_options(command: Callable) -> Callable:
                              "build time from a few frames built in memory; write nothing into --out.")(command)
 
 
+def split_names(text: str | None) -> list[str] | None:
+    """``--splits A,B`` as a list of split names; None (every split of the source) when not given."""
+    return [s.strip() for s in text.split(",") if s.strip()] if text else None
+
+
 @click.group(cls=OneLineGroup)
 @version_option
 def main() -> None:
@@ -95,30 +96,27 @@ def main() -> None:
 @click.option("--root", required=True, type=click.Path(path_type=Path), help="nuScenes data root.")
 @click.option("--version", default="v1.0-trainval", show_default=True,
               help="v1.0-trainval, v1.0-mini or v1.0-test.")
-@click.option("--drivable-area", type=click.Choice(["layer", "segments"]), default="layer", show_default=True,
+@click.option("--drivable-area", type=click.Choice(list(NUSCENES_CLASS_LAYERS)), default="layer", show_default=True,
               help="layer: the devkit's drivable_area layer (as released); segments: road_segment + lane (paper).")
-@click.option("--classes", "class_set", type=click.Choice(["map", "map+objects"]), default="map", show_default=True,
+@click.option("--classes", "class_set", type=click.Choice(list(CLASS_SETS)), default="map", show_default=True,
               help="map: the 6 map classes; map+objects: then vehicle and pedestrian from the annotated boxes.")
-@click.option("--min-visibility", type=click.IntRange(1, 4), default=None,
+@click.option("--min-visibility", type=int, default=None,
               help="With map+objects: drop boxes whose nuScenes visibility token is lower "
-                   "(1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 % visible) [default: 1, keep all].")
+                   "(1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 % visible) [default: keep every box].")
 @build_options
 def nuscenes(root: Path, version: str, drivable_area: str, class_set: str, min_visibility: int | None,
              **common) -> None:
     """nuScenes -> nuScenes-360 (6 map classes [+ 2 object classes], the key frames of the chosen splits)."""
-    if min_visibility is not None and class_set == "map":
-        raise BadFlag(f"--min-visibility {min_visibility}: needs --classes map+objects")
-
     # nuScenes rigs are true camera poses (every geometry fits) and image sizes come from the tables.
     def source(_: Geometry, __: CameraSubset) -> DataSource:
         from stitcher.sources.nuscenes import NuScenesSource  # imports the devkit (~1.5 s)
-        from stitcher.sources.nuscenes_objects import ObjectLabels
+        from stitcher.sources.nuscenes_objects import object_labels
 
-        objects = ObjectLabels(min_visibility or 1) if class_set == "map+objects" else None
+        objects = object_labels(class_set, min_visibility)  # refused before the tables load, not after
         click.echo(f"loading nuScenes {version} tables from {root} ...", err=True)
         return NuScenesSource(root, version, drivable_area=drivable_area, objects=objects)
 
-    build_from_flags(source, NUSCENES_CAMERAS, **common)
+    build_from_flags(source, NUSCENES_CAMERAS, flags={"class_set": "--classes"}, **common)
 
 
 @main.command("deepaccident")
@@ -140,25 +138,38 @@ def deepaccident(root: Path, **common) -> None:
 
 
 def build_from_flags(make_source: Callable[[Geometry, CameraSubset], DataSource], camera_names: tuple[str, ...],
-                     *, out: Path, splits: str | None, workers: int | None, shard_size: int, geometry: str,
-                     cameras: str | None, codec: str, quality: int, limit: int | None, skip_bad: bool, part: Part,
-                     cache_dir: Path | None, manifest_only: bool, dry_run: bool, no_space_check: bool,
-                     sphere_radius: str | None = None) -> None:
-    """Plan, check the free space, build this part and print the summary (``dry_run``: print the plan and
-    its estimate instead); every OneBevError becomes a one-line error.
+                     *, flags: Mapping[str, str] | None = None, out: Path, splits: str | None, workers: int | None,
+                     shard_size: int, geometry: str, sphere_radius: str | None, cameras: str | None, codec: str,
+                     quality: int, limit: int | None, skip_bad: bool, part: str, cache_dir: Path | None,
+                     manifest_only: bool, dry_run: bool, no_space_check: bool) -> None:
+    """Parse the shared flags' text into typed build options, make the source from them and build it.
 
-    ``geometry`` and ``sphere_radius`` are the flags' text, resolved here into the one geometry object
-    that ``make_source`` and the build options receive; ``cameras`` is checked against the dataset's
-    ``camera_names`` into the subset both receive too.
+    ``geometry`` and ``sphere_radius`` become the one geometry object that ``make_source`` and the options
+    receive, ``cameras`` the subset of the dataset's ``camera_names`` both receive too. A refused value is
+    one line under its flag; ``flags`` names the flag of each field whose flag is not the field's own name.
     """
     try:
-        chosen_geometry = resolve(geometry, sphere_radius)  # a refused value is "--flag VALUE: why", exit 2
-        kept = CameraSubset.parse(cameras, camera_names)  # likewise "--cameras NAME: unknown camera ..."
-        options = BuildOptions(geometry=chosen_geometry, codec=codec, quality=quality, shard_size=shard_size,
-                               limit=limit, skip_bad=skip_bad, part=part, cache_dir=cache_dir, cameras=kept,
-                               **({"workers": workers} if workers else {}))
-        chosen = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
-        prepared = prepare_build(make_source(chosen_geometry, kept), out, options=options, splits=chosen)
+        options = BuildOptions(geometry=resolve(geometry, sphere_radius), codec=codec, quality=quality,
+                               shard_size=shard_size, limit=limit, skip_bad=skip_bad, part=Part.parse(part),
+                               cache_dir=cache_dir, cameras=CameraSubset.parse(cameras, camera_names),
+                               workers=workers or available_cores())
+        source = make_source(options.geometry, options.cameras)
+    except OneBevError as error:
+        raise user_error(error, flags) from None
+    build_dataset(source, out, options, split_names(splits), manifest_only=manifest_only, dry_run=dry_run,
+                  space_check=not no_space_check)
+
+
+def build_dataset(source: DataSource, out: Path, options: BuildOptions, splits: Sequence[str] | None = None, *,
+                  manifest_only: bool = False, dry_run: bool = False, space_check: bool = True) -> None:
+    """Plan, check the free space, build this part and print the summary; every OneBevError becomes a
+    one-line error.
+
+    ``splits`` None builds every split of the source; ``manifest_only`` only writes the manifest of a build
+    whose parts have all finished; ``dry_run`` prints the plan and its estimate instead of building.
+    """
+    try:
+        prepared = prepare_build(source, out, options=options, splits=splits)
         warned: list[str] = []
 
         def warn(text: str) -> None:  # once a command: the estimate and the build may meet the same problem
@@ -173,8 +184,11 @@ def build_from_flags(make_source: Callable[[Geometry, CameraSubset], DataSource]
         if dry_run:
             click.echo(format_plan(prepared, estimate_build(prepared, warn=warn)))
             return
-        if not no_space_check:
-            check_free_space(prepared, warn=warn)
+        if space_check:
+            try:
+                check_free_space(prepared, warn=warn)
+            except OneBevError as error:  # the remedy is a flag: the CLI's to name
+                raise click.ClickException(f"{error}; free space or pass --no-space-check") from None
         click.echo(_plan_line(prepared), err=True)
         with ProgressBar(unit="frame", total=prepared.todo_frames) as bar:
             summary = run_build(prepared, progress=bar.advance, warn=warn)

@@ -83,7 +83,7 @@ def main(a: Path, b: Path, splits: tuple[str, ...], json_path: Path | None, plot
         if plot is not None:
             plot_psnr(comparison, plot)
     except OneBevError as error:
-        raise user_error(error) from None
+        raise user_error(error, {"splits": "--split"}) from None
     click.echo(format_comparison(comparison))
     if json_path is not None:
         write_text_atomic(json_path, json.dumps(comparison.to_json(), indent=1, allow_nan=False) + "\n")

@@ -52,7 +52,7 @@ def main(path: Path, split: str, as_json: bool, plot: Path | None, raw: str | No
             ratio_chart(stats.dataset, stats.classes, stats.counts.pixel_ratio,
                         stats.counts.presence_ratio, stats.counts.frames, plot)
     except OneBevError as err:
-        raise user_error(err) from None
+        raise user_error(err, {"splits": "--split"}) from None
     click.echo(json.dumps(stats.to_json(), indent=2) if as_json else format_report(stats))
     if plot is not None:
         click.echo(f"plot written to {plot}", err=True)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING
 
 import click
@@ -40,8 +40,11 @@ _PREVIEW = click.option("--preview", type=click.Path(dir_okay=False), default=No
 
 
 def _run(make: Callable[..., dict], unit: str, preview: str | None, sheet: Callable[[], np.ndarray],
-         **kwargs) -> None:
-    """Synthesise with a progress bar, then write the contact sheet ``sheet()`` to ``preview`` if asked."""
+         flags: Mapping[str, str] | None = None, **kwargs) -> None:
+    """Synthesise with a progress bar, then write the contact sheet ``sheet()`` to ``preview`` if asked.
+
+    ``flags`` names the flag of each argument of ``make`` whose flag is not the argument's own name.
+    """
     from stitcher.synth.contact_sheet import write_contact_sheet
 
     try:
@@ -51,7 +54,7 @@ def _run(make: Callable[..., dict], unit: str, preview: str | None, sheet: Calla
             write_contact_sheet(preview, sheet())
             summary["preview"] = preview
     except OneBevError as error:
-        raise user_error(error) from None
+        raise user_error(error, flags) from None
     click.echo(json.dumps(summary, indent=1))
 
 
@@ -106,6 +109,6 @@ def deepaccident(out, seed, n_train, n_val, n_test, frames_per_scenario, image_s
     from stitcher.synth.deepaccident import make_deepaccident
 
     counts = {"train": n_train, "val": n_val, **({"test": n_test} if n_test else {})}
-    _run(make_deepaccident, "frame", preview, lambda: deepaccident_contact_sheet(out)[0], out_dir=out, seed=seed,
-         scenarios_per_split=counts, frames_per_scenario=frames_per_scenario, image_size=image_size, bev_size=bev_size,
-         as_shipped=as_shipped)
+    _run(make_deepaccident, "frame", preview, lambda: deepaccident_contact_sheet(out)[0],
+         flags={"scenarios_per_split": "--train/--val/--test"}, out_dir=out, seed=seed, scenarios_per_split=counts,
+         frames_per_scenario=frames_per_scenario, image_size=image_size, bev_size=bev_size, as_shipped=as_shipped)

@@ -7,7 +7,8 @@ possibly ``optimizer``, ``message_hub`` and ``param_schedulers``. It is read wit
 is refused before anything of the file runs. Every key of their state dict must map onto one of ours
 with the same shape and every one of ours must be covered; otherwise nothing is written and the error
 lists the keys by name. The network is the same computation as theirs, so the weights are used as they
-are, with the input normalisation they were trained with (``reference``).
+are, with the input normalisation they were trained with (``reference``). :data:`RELEASED_NETWORKS` says what
+each released network is (its training preset and data set); :func:`infer_preset` tells which one a file holds.
 
 Name correspondence (theirs -> ours), from their module definitions (VMamba ``Backbone_VSSM``,
 ``NeckOneBEV``, ``ProcessorOneBEV`` with ``MambaViewTransformation``, ``HeadOneBEV``):
@@ -20,7 +21,7 @@ Name correspondence (theirs -> ours), from their module definitions (VMamba ``Ba
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
@@ -29,7 +30,8 @@ from typing import Any
 import torch
 
 from onebev_model import ModelConfig, OneBEV
-from onebev_model.checkpointing import save_atomic
+from onebev_model.checkpointing import Checkpoint
+from onebev_model.model_config import preset_config
 from onebev_model.safe_torch_load import ForbiddenGlobal, restricted_torch_load
 from onebev_model.training_config import resolve
 from stitcher.errors import OneBevError
@@ -45,6 +47,48 @@ _LISTED_KEYS = 12
 
 class AuthorsCheckpointError(OneBevError, ValueError):
     """The file cannot be read safely or does not fit the model; the message names the file and the keys."""
+
+
+@dataclass(frozen=True)
+class ReleasedNetwork:
+    """A network the authors trained and released: the training preset whose network it is and the data set it
+    learnt (whose classes, in the head's channel order, the data set's release layout lists)."""
+
+    training_preset: str
+    dataset: str
+
+
+RELEASED_NETWORKS: dict[str, ReleasedNetwork] = {
+    "onebev-nuscenes": ReleasedNetwork(training_preset="nuscenes-360", dataset="nuscenes-360"),
+    "onebev-deepaccident": ReleasedNetwork(training_preset="deepaccident-360", dataset="deepaccident-360"),
+}
+"""The authors' released networks by model preset (:mod:`onebev_model.model_config`)."""
+
+_CLASSIFIER_WEIGHT = re.compile(r"head\.layer\.(\d+)\.weight")
+
+
+def released_network(model_preset: str) -> ReleasedNetwork:
+    """The released network of ``model_preset`` (the ``--preset`` choice); any other preset is refused."""
+    if model_preset not in RELEASED_NETWORKS:
+        raise AuthorsCheckpointError(f"--preset {model_preset}: the authors released no such network; choose "
+                                     f"{', '.join(RELEASED_NETWORKS)}")
+    return RELEASED_NETWORKS[model_preset]
+
+
+def infer_preset(state_dict: Mapping[str, torch.Tensor], source: str | PathLike[str]) -> str:
+    """The model preset of the released network whose class count the authors' head outputs (its last layer
+    ``head.layer.N`` is the classifier).
+
+    Raises:
+        AuthorsCheckpointError: naming ``source`` when no released network has that many classes.
+    """
+    layers = [int(match[1]) for key in state_dict if (match := _CLASSIFIER_WEIGHT.fullmatch(key))]
+    outputs = state_dict[f"head.layer.{max(layers)}.weight"].shape[0] if layers else None
+    by_classes = {preset_config(name).num_classes: name for name in RELEASED_NETWORKS}
+    if outputs not in by_classes:
+        raise AuthorsCheckpointError(f"{source}: cannot tell the preset from the head (its last layer has {outputs} "
+                                     f"outputs); give --preset ({', '.join(RELEASED_NETWORKS)})")
+    return by_classes[outputs]
 
 
 Rename = Callable[[re.Match[str]], str | None]
@@ -197,11 +241,10 @@ def write_checkpoint(authors: AuthorsCheckpoint, target: str | PathLike[str], *,
     """
     train_config = resolve(training_preset, {"normalization": NORMALIZATION}).for_classes(len(classes))
     state = convert_state_dict(authors.state_dict, train_config.model, str(authors.path))
-    save_atomic({
-        "model": state, "train_config": train_config.to_dict(), "classes": list(classes), "dataset": dataset,
-        "imported_from": {"file": str(authors.path), "sha256": authors.sha256, "meta": authors.meta,
-                          "unused_entries": list(authors.unused_entries)},
-    }, Path(target))
+    provenance = {"file": str(authors.path), "sha256": authors.sha256, "meta": authors.meta,
+                  "unused_entries": list(authors.unused_entries)}
+    Checkpoint(model=state, train_config=train_config, classes=classes, dataset=dataset,
+               imported_from=provenance).save(target)
     names = _parameter_names(train_config.model)  # one meta-device build, not one per tensor
     parameters = sum(t.numel() for k, t in state.items() if k in names)
     return ImportReport(tensors=len(state), parameters=parameters, model_preset=train_config.model_preset,

@@ -1,18 +1,20 @@
-"""Training checkpoints: atomic writes, safe loading, RNG state capture, model rebuild.
+"""Checkpoints: the one type that owns their schema (:class:`Checkpoint`), atomic writes, safe loading, RNG state.
 
-A checkpoint is a plain dict of tensors and JSON-able values (loadable with
-``torch.load(weights_only=True)``) with the keys ``model`` (weights), ``train_config`` (the resolved
-:class:`TrainConfig` of the run, network config included), ``optimizer``, ``scheduler``, ``scaler``,
-``epoch`` (epochs completed), ``step`` (optimiser steps done), ``rng`` (one entry per process),
-``best_miou``, ``classes``, ``dataset`` and ``label_prior`` (each class's mean training mask, (C, X, Y)
-float32). Version 0.1 checkpoints stored the network config apart, under ``model_config`` (and the
-model preset under ``model_name``); :func:`checkpoint_config` reads both layouts.
+A checkpoint file is a plain dict of tensors and JSON-able values (loadable with
+``torch.load(weights_only=True)``), one key per field of :class:`Checkpoint`, in the fields' order; a field
+that is None is not written. Training writes every field but ``imported_from``; an import of the authors'
+weights writes ``model``, ``train_config``, ``classes``, ``dataset`` and ``imported_from``. Version 0.1
+checkpoints stored the network config apart, under ``model_config`` (and the model preset under
+``model_name``); :meth:`Checkpoint.load` reads them into the current layout.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import shutil
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -23,6 +25,114 @@ from onebev_model import OneBEV
 from onebev_model.training_config import TrainConfig
 from stitcher.errors import DataError, OneBevError
 from stitcher.formats.atomic import write_atomic
+
+
+@dataclass(frozen=True, kw_only=True)
+class Checkpoint:
+    """Everything a checkpoint holds, one field per key of the file, in the file's key order.
+
+    The fields from ``optimizer`` to ``label_prior`` are the training state that ``--resume`` continues from
+    (None in an imported checkpoint); ``imported_from`` is set by an import only.
+    """
+
+    model: dict[str, torch.Tensor]
+    """The network's ``state_dict()``."""
+    train_config: TrainConfig
+    """The run's resolved configuration, network included (stored as :meth:`TrainConfig.to_dict`)."""
+    optimizer: dict[str, Any] | None = None
+    """``AdamW.state_dict()``."""
+    scheduler: dict[str, Any] | None = None
+    """``LambdaLR.state_dict()`` of the warm-up + cosine schedule."""
+    scaler: dict[str, Any] | None = None
+    """``GradScaler.state_dict()`` (empty unless fp16 on CUDA)."""
+    epoch: int | None = None
+    """Epochs completed."""
+    step: int | None = None
+    """Optimiser steps completed."""
+    rng: list[dict[str, Any]] | None = None
+    """Every training process's generator states (:func:`capture_rng`), in rank order."""
+    best_miou: float | None = None
+    """Best validation mIoU@max so far; -1.0 before the first evaluation."""
+    classes: tuple[str, ...]
+    """Class names in the order of the network's output channels (stored as a list)."""
+    dataset: str
+    """The data set trained on (the manifest's ``dataset``)."""
+    label_prior: torch.Tensor | None = None
+    """Each class's mean training mask, (C, X, Y) float32: the prior baseline's constant prediction."""
+    imported_from: dict[str, Any] | None = None
+    """Where imported weights came from (:func:`onebev_model.authors_checkpoint.write_checkpoint`)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "classes", tuple(self.classes))  # frozen: a list given is kept as a tuple
+
+    @property
+    def resumable(self) -> bool:
+        """Whether it holds the whole training state a run continues from (an imported checkpoint does not)."""
+        state = (self.optimizer, self.scheduler, self.scaler, self.epoch, self.step, self.rng, self.best_miou,
+                 self.label_prior)
+        return all(value is not None for value in state)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The dict :meth:`save` hands to ``torch.save``: the fields in order, None ones left out."""
+        values = {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
+        values.update(train_config=self.train_config.to_dict(), classes=list(self.classes))
+        return {key: value for key, value in values.items() if value is not None}
+
+    @classmethod
+    def from_dict(cls, saved: Mapping[str, Any]) -> Checkpoint:
+        """The checkpoint a ``torch.load``ed dict holds, a 0.1 one's upgraded (keys of no field are dropped)."""
+        known = {field.name for field in dataclasses.fields(cls)}
+        values = {key: value for key, value in saved.items() if key in known}
+        return cls(**{**values, "train_config": checkpoint_config(saved)})
+
+    def save(self, path: str | Path) -> None:
+        """Write the checkpoint to ``path`` atomically: the file is whole or untouched.
+
+        A write the file system refuses raises the :class:`~stitcher.formats.atomic.WriteError` naming ``path``
+        and the cause, and leaves no temporary file.
+        """
+        _save_atomic(self.to_dict(), Path(path))
+
+    @classmethod
+    def load(cls, path: str | Path, option: str = "--checkpoint") -> Checkpoint:
+        """Read a checkpoint on the CPU without running any code from it (torch's weights-only loader).
+
+        Raises:
+            OneBevError: no file at ``path``, naming ``option``.
+            DataError: naming the file: not a torch file, a key missing, or a config that does not read.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise OneBevError(f"{option}: no checkpoint at {path}")
+        try:
+            saved = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:  # torch raises many kinds for a damaged or foreign file
+            raise DataError(f"{path}: not a readable onebev checkpoint ({type(error).__name__}: {error})") from None
+        required = {field.name for field in dataclasses.fields(cls) if field.default is dataclasses.MISSING}
+        missing = required - set(saved if isinstance(saved, dict) else ())
+        if missing:
+            raise DataError(f"{path}: not an onebev checkpoint (missing {', '.join(sorted(missing))})")
+        try:
+            return cls.from_dict(saved)
+        except (OneBevError, ValueError, KeyError, TypeError) as error:
+            raise DataError(f"{path}: its training config is not readable ({error})") from None
+
+    def network(self) -> OneBEV:
+        """The trained network, rebuilt from the checkpoint's own config and weights (CPU, eval mode)."""
+        model = OneBEV(self.train_config.model)
+        model.load_state_dict(self.model)
+        return model.eval()
+
+
+def checkpoint_config(saved: Mapping[str, Any]) -> TrainConfig:
+    """The resolved configuration of a ``torch.load``ed checkpoint dict (a 0.1 one's: its network config was
+    apart, under ``model_config``)."""
+    return TrainConfig.from_dict(saved["train_config"], legacy_model=saved.get("model_config"))
+
+
+def rebuild_model(saved: Mapping[str, Any]) -> OneBEV:
+    """The trained network of a ``torch.load``ed checkpoint dict (CPU, eval mode), as docs/checkpoint.md reads one."""
+    return Checkpoint.from_dict(saved).network()
 
 
 class _ErrorKeepingFile:
@@ -47,12 +157,9 @@ class _ErrorKeepingFile:
         self.handle.flush()
 
 
-def save_atomic(state: dict[str, Any], path: Path) -> None:
-    """Write ``state`` to ``path`` atomically: the file is whole or untouched.
-
-    A write the file system refuses raises the :class:`~stitcher.formats.atomic.WriteError` naming ``path`` and the
-    cause, and leaves no temporary file.
-    """
+def _save_atomic(state: dict[str, Any], path: Path) -> None:
+    """``torch.save`` ``state`` to ``path`` through :func:`~stitcher.formats.atomic.write_atomic`, a refused write
+    raised as its OSError (which write_atomic names)."""
 
     def write(temporary: Path) -> None:
         with open(temporary, "wb") as handle:
@@ -70,37 +177,6 @@ def save_atomic(state: dict[str, Any], path: Path) -> None:
 def copy_atomic(source: Path, target: Path) -> None:
     """Copy ``source`` to ``target`` atomically (RUN/last.pt from a new RUN/best.pt)."""
     write_atomic(target, lambda temporary: shutil.copyfile(source, temporary))
-
-
-def load_checkpoint(path: str | Path, option: str = "--checkpoint") -> dict[str, Any]:
-    """Read a checkpoint on the CPU; a missing or unreadable file raises naming it and the option."""
-    path = Path(path)
-    if not path.is_file():
-        raise OneBevError(f"{option}: no checkpoint at {path}")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises many kinds for a damaged or foreign file
-        raise DataError(f"{path}: not a readable onebev checkpoint ({type(error).__name__}: {error})") from None
-    missing = {"model", "train_config", "classes"} - set(checkpoint if isinstance(checkpoint, dict) else ())
-    if missing:
-        raise DataError(f"{path}: not an onebev checkpoint (missing {', '.join(sorted(missing))})")
-    try:
-        checkpoint_config(checkpoint)
-    except (OneBevError, ValueError, KeyError, TypeError) as error:
-        raise DataError(f"{path}: its training config is not readable ({error})") from None
-    return checkpoint
-
-
-def checkpoint_config(checkpoint: dict[str, Any]) -> TrainConfig:
-    """The resolved configuration the checkpoint was trained with (a 0.1 checkpoint's too)."""
-    return TrainConfig.from_dict(checkpoint["train_config"], legacy_model=checkpoint.get("model_config"))
-
-
-def rebuild_model(checkpoint: dict[str, Any]) -> OneBEV:
-    """The trained network, rebuilt from the checkpoint's own config and weights (CPU, eval mode)."""
-    model = OneBEV(checkpoint_config(checkpoint).model)
-    model.load_state_dict(checkpoint["model"])
-    return model.eval()
 
 
 def capture_rng() -> dict[str, Any]:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from onebev_model.checkpointing import checkpoint_config, load_checkpoint, rebuild_model
+from onebev_model.checkpointing import Checkpoint
 from onebev_model.data import ShardDataset, to_network_input
 from onebev_model.metrics import format_table
 from onebev_model.model import OneBEV
@@ -51,10 +51,12 @@ class TrainedModel:
 
 
 def load_trained(path: str | Path, device: torch.device) -> TrainedModel:
-    """Read a checkpoint written by training (version 0.1 included) and rebuild its network on ``device``."""
-    saved = load_checkpoint(path)
-    return TrainedModel(Path(path), checkpoint_config(saved), rebuild_model(saved).to(device), tuple(saved["classes"]),
-                        saved["dataset"], saved.get("label_prior"), device)
+    """Read a checkpoint written by training or an import (version 0.1 included) and rebuild its network on
+    ``device``."""
+    checkpoint = Checkpoint.load(path)
+    return TrainedModel(path=Path(path), config=checkpoint.train_config, model=checkpoint.network().to(device),
+                        classes=checkpoint.classes, dataset=checkpoint.dataset, label_prior=checkpoint.label_prior,
+                        device=device)
 
 
 @torch.no_grad()

@@ -1,11 +1,12 @@
-"""The OneBEV training loop: one function, readable top to bottom.
+"""The OneBEV training loop: short functions, read top to bottom from :func:`train`.
 
 ``train`` runs single-process (CPU or one GPU) or under ``torchrun`` (DistributedDataParallel,
 detected from the ``RANK``/``WORLD_SIZE`` environment; gloo on CPU, nccl on CUDA). Only rank 0
 reports, writes logs and checkpoints; evaluation is split over the ranks and its counts summed,
 which gives exactly the single-process numbers. Checkpoints are written at the end of every epoch
 with everything needed to continue bit-exactly on CPU: weights, optimiser, LR schedule, grad scaler,
-counters and every process's RNG state (data order and augmentations are seeded per epoch).
+counters and every process's RNG state (data order and augmentations are seeded per epoch), as one
+:class:`~onebev_model.checkpointing.Checkpoint`.
 Every file is written whole or not at all (checkpoints and config.json atomically, log rows appended or cut
 back): a write the file system refuses (full, read-only) is a one-line WriteError naming the file, and the
 previous epoch's RUN/last.pt stays as it was, ready for ``--resume``.
@@ -21,7 +22,7 @@ import os
 import platform
 import warnings
 from collections.abc import Iterable, Iterator
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
@@ -33,8 +34,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from onebev_model import OneBEV, load_pretrained_backbone
-from onebev_model.checkpointing import (capture_rng, checkpoint_config, copy_atomic, load_checkpoint, restore_rng,
-                                        save_atomic)
+from onebev_model.checkpointing import Checkpoint, capture_rng, copy_atomic, restore_rng
 from onebev_model.data import ShardDataset, shard_loader, worker_error_message
 from onebev_model.metrics import SplitScores, ring_masks
 from onebev_model.training_config import TrainConfig
@@ -43,6 +43,9 @@ from stitcher.formats.atomic import append_text, make_folder, write_text_atomic
 from stitcher.formats.shards import read_manifest
 
 T = TypeVar("T")
+LAST, BEST = "last.pt", "best.pt"
+"""RUN/last.pt (written every epoch, what ``--resume`` continues from) and RUN/best.pt (best val mIoU@max)."""
+LOSS_LOG, METRICS_LOG = "train_log.csv", "metrics.jsonl"
 
 
 class TrainingDiverged(OneBevError):
@@ -277,9 +280,18 @@ def open_tensorboard(run_dir: Path) -> TensorBoardLog | None:
         return None
 
 
+def _resumable_checkpoint(path: Path) -> Checkpoint:
+    """The checkpoint ``--resume`` continues from; one without training state (an imported one) is refused."""
+    checkpoint = Checkpoint.load(path, "--resume")
+    if not checkpoint.resumable:
+        raise OneBevError(f"--resume: {path} holds no optimiser state to continue from (an imported checkpoint has "
+                          "none); start a new run in another folder")
+    return checkpoint
+
+
 def saved_config(run_dir: str | Path) -> TrainConfig:
     """The resolved configuration of the run in ``run_dir``, read from ``RUN/last.pt``, for ``--resume``."""
-    return checkpoint_config(load_checkpoint(Path(run_dir) / "last.pt", "--resume"))
+    return _resumable_checkpoint(Path(run_dir) / LAST).train_config
 
 
 def train(
@@ -307,180 +319,308 @@ def train(
             dist.destroy_process_group()
 
 
+@dataclass(frozen=True)
+class _Data:
+    """The shard folder as training reads it (HDF5 files open in the workers), and the batch arithmetic."""
+
+    folder: Path
+    classes: list[str]
+    dataset: str
+    label_size: tuple[int, int]
+    train_set: ShardDataset
+    val_set: ShardDataset | None
+    sampler: DistributedSampler
+    loader: DataLoader
+    accum_steps: int
+    """Micro-batches per optimiser step."""
+    global_batch: int
+    steps_per_epoch: int
+
+
+@dataclass(frozen=True)
+class _Optimisation:
+    """The network and what steps it: AdamW, the per-step LR schedule and the grad scaler."""
+
+    model: OneBEV
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler
+
+
+@dataclass
+class _Progress:
+    """Where a run stands; ``prior`` (each class's mean training mask) is checkpointed with it."""
+
+    prior: torch.Tensor
+    epoch: int = 0
+    """Epochs completed."""
+    step: int = 0
+    """Optimiser steps completed."""
+    best_miou: float = -1.0
+
+
+@dataclass
+class _Run:
+    """A run in progress: its configuration, process, data, network, where it stands and where it writes."""
+
+    cfg: TrainConfig
+    runtime: Runtime
+    data: _Data
+    parts: _Optimisation
+    network: torch.nn.Module
+    """What the steps call: the network, wrapped in DistributedDataParallel under torchrun."""
+    autocast: AbstractContextManager[Any]
+    progress: _Progress
+    folder: Path
+    reporter: Reporter
+    tensorboard: TensorBoardLog | None = None
+
+
 def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, resume: bool,
            pretrained: str | Path | None, reporter: Reporter | None) -> dict[str, Any]:
-    master = runtime.is_master
-    reporter = reporter if (reporter and master) else SilentReporter()
-    device = runtime.device
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
-    checkpoint = load_checkpoint(last_path, "--resume") if resume else None
+    """:func:`train` in a started runtime: set up, restore or start, then the epochs."""
+    reporter = reporter if (reporter and runtime.is_master) else SilentReporter()
+    checkpoint = _resumable_checkpoint(run_dir / LAST) if resume else None
     torch.manual_seed(cfg.seed + runtime.rank)
+    manifest = read_manifest(data_dir)  # it fixes the classes and the label size
+    cfg = cfg.for_classes(len(manifest["classes"])).for_grid(manifest["bev"]["range_m"])
+    data = _open_data(data_dir, manifest, cfg, runtime)
+    parts = _build(cfg, data, runtime.device, None if resume else pretrained)
+    if checkpoint is None:
+        progress = _Progress(prior=torch.from_numpy(data.train_set.mean_mask()))
+    else:
+        progress = _restore(parts, checkpoint, runtime)
+        reporter.info(f"resuming {run_dir / LAST} after epoch {progress.epoch} (step {progress.step})"
+                      + (f"; --pretrained {pretrained} is not loaded over its weights" if pretrained else ""))
+    run = _Run(cfg=cfg, runtime=runtime, data=data, parts=parts, network=_distributed(parts.model, runtime),
+               autocast=autocast_context(cfg, runtime.device), progress=progress, folder=run_dir, reporter=reporter)
+    if runtime.is_master:
+        run.tensorboard = _open_logs(run, resumed=checkpoint is not None)
+    preset_batch = "" if cfg.global_batch in (None, data.global_batch) else f" (not the configured {cfg.global_batch})"
+    reporter.info(f"global batch {data.global_batch}{preset_batch} = {cfg.batch_size} per process x "
+                  f"{runtime.world_size} process(es) x {data.accum_steps} accumulation step(s); "
+                  f"{data.steps_per_epoch} optimiser steps per epoch")
+    summary = _epochs(run)
+    if run.tensorboard is not None:
+        run.tensorboard.close()
+    return summary if runtime.is_master else {}
 
-    # ---- data: the manifest fixes classes and label size; HDF5 files open in the workers
-    manifest = read_manifest(data_dir)
-    classes = list(manifest["classes"])
-    cfg = cfg.for_classes(len(classes)).for_grid(manifest["bev"]["range_m"])
+
+def _open_data(folder: Path, manifest: dict[str, Any], cfg: TrainConfig, runtime: Runtime) -> _Data:
+    """The training split (augmented, sampled per rank), the validation split when evaluated, and the batches."""
     input_size = cfg.model.input_size
     augment = {"shift_augment": cfg.shift_augment, "mirror_augment": cfg.mirror_augment, "seed": cfg.seed}
-    train_set = ShardDataset.from_manifest(data_dir, cfg.train_split, input_size, **augment)
-    val_set = ShardDataset.from_manifest(data_dir, cfg.val_split, input_size) if cfg.eval_every else None
+    train_set = ShardDataset.from_manifest(folder, cfg.train_split, input_size, **augment)
+    val_set = ShardDataset.from_manifest(folder, cfg.val_split, input_size) if cfg.eval_every else None
     sampler = DistributedSampler(train_set, num_replicas=runtime.world_size, rank=runtime.rank,
                                  shuffle=True, seed=cfg.seed)
     loader = shard_loader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                          pin_memory=device.type == "cuda")
+                          pin_memory=runtime.device.type == "cuda")
     if len(loader) == 0:
-        raise DataError(f"{data_dir}: split {cfg.train_split!r} has no frames")
+        raise DataError(f"{folder}: split {cfg.train_split!r} has no frames")
     accum_steps = cfg.accumulation(runtime.world_size)
-    global_batch = cfg.batch_size * runtime.world_size * accum_steps
-    steps_per_epoch = math.ceil(len(loader) / accum_steps)
+    return _Data(folder=folder, classes=list(manifest["classes"]), dataset=manifest["dataset"],
+                 label_size=tuple(manifest["bev"]["size"]), train_set=train_set, val_set=val_set, sampler=sampler,
+                 loader=loader, accum_steps=accum_steps, global_batch=cfg.batch_size * runtime.world_size * accum_steps,
+                 steps_per_epoch=math.ceil(len(loader) / accum_steps))
 
-    # ---- model, optimiser, schedule, scaler
+
+def _build(cfg: TrainConfig, data: _Data, device: torch.device, pretrained: str | Path | None) -> _Optimisation:
+    """A fresh network on ``device`` (its backbone from ``pretrained`` when given), AdamW, the warm-up + cosine
+    schedule over the run's optimiser steps and the grad scaler (enabled for fp16 on CUDA only)."""
     model = OneBEV(cfg.model)
-    label_size = tuple(manifest["bev"]["size"])
-    if tuple(cfg.model.logits_size) != label_size:
+    if tuple(cfg.model.logits_size) != data.label_size:
         raise OneBevError(f"model {cfg.model_preset} predicts {cfg.model.logits_size} cells but the labels in "
-                          f"{data_dir} are {label_size}")
-    if pretrained and not resume:
+                          f"{data.folder} are {data.label_size}")
+    if pretrained:
         load_pretrained_backbone(model, pretrained)
     model.to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
-    schedule = WarmupCosine(round(cfg.warmup_epochs * steps_per_epoch), round(cfg.cosine_epochs * steps_per_epoch),
-                            cfg.warmup_factor)
+    steps = data.steps_per_epoch
+    schedule = WarmupCosine(round(cfg.warmup_epochs * steps), round(cfg.cosine_epochs * steps), cfg.warmup_factor)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
     scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda" and cfg.amp == "fp16")
-    autocast = autocast_context(cfg, device)
+    return _Optimisation(model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler)
 
-    epoch, step, best_miou = 0, 0, -1.0
-    if checkpoint is None:
-        prior = torch.from_numpy(train_set.mean_mask())
-    else:
-        model.load_state_dict(checkpoint["model"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        scheduler.load_state_dict(checkpoint["scheduler"])
-        scaler.load_state_dict(checkpoint["scaler"])
-        epoch, step, best_miou = checkpoint["epoch"], checkpoint["step"], checkpoint["best_miou"]
-        prior = checkpoint["label_prior"]
-        rng = checkpoint["rng"]
-        restore_rng(rng[runtime.rank] if len(rng) == runtime.world_size else rng[0])
-        reporter.info(f"resuming {last_path} after epoch {epoch} (step {step})"
-                      + (f"; --pretrained {pretrained} is not loaded over its weights" if pretrained else ""))
-    raw_model = model
-    if runtime.distributed:
-        # Every trainable parameter gets a gradient (the unused stage-0 outnorm is frozen, spec 1.1), so DDP
-        # needs no search for unused ones (an extra graph walk each step).
-        model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    # ---- logs: config.json once, CSV of losses, metrics.jsonl per evaluation
-    loss_log, metrics_log = run_dir / "train_log.csv", run_dir / "metrics.jsonl"
-    tensorboard = None
-    if master:
-        make_folder(run_dir)
-        config_record = {
-            "train": cfg.to_dict(), "data": str(data_dir), "dataset": manifest["dataset"], "classes": classes,
-            "world_size": runtime.world_size, "device": str(device), "steps_per_epoch": steps_per_epoch,
-            "global_batch": global_batch, "accum_steps": accum_steps,
-            "torch": torch.__version__, "python": platform.python_version(),
-        }
-        write_text_atomic(run_dir / "config.json", json.dumps(config_record, indent=2) + "\n")
-        if checkpoint is not None:
-            keep_log_rows(loss_log, lambda row: int(row["step"]) <= step, jsonl=False)
-            keep_log_rows(metrics_log, lambda row: row["epoch"] <= epoch, jsonl=True)
-        if not loss_log.exists():
-            write_text_atomic(loss_log, "epoch,step,loss,lr\n")
-        tensorboard = open_tensorboard(run_dir)
+def _restore(parts: _Optimisation, checkpoint: Checkpoint, runtime: Runtime) -> _Progress:
+    """Continue where ``checkpoint`` stopped: weights, optimiser, schedule, scaler, counters and this rank's RNG
+    (every rank takes the first one when the number of processes changed)."""
+    parts.model.load_state_dict(checkpoint.model)
+    parts.optimizer.load_state_dict(checkpoint.optimizer)
+    parts.scheduler.load_state_dict(checkpoint.scheduler)
+    parts.scaler.load_state_dict(checkpoint.scaler)
+    rng = checkpoint.rng
+    restore_rng(rng[runtime.rank] if len(rng) == runtime.world_size else rng[0])
+    return _Progress(prior=checkpoint.label_prior, epoch=checkpoint.epoch, step=checkpoint.step,
+                     best_miou=checkpoint.best_miou)
 
-    preset_batch = "" if cfg.global_batch in (None, global_batch) else f" (not the configured {cfg.global_batch})"
-    reporter.info(f"global batch {global_batch}{preset_batch} = {cfg.batch_size} per process x {runtime.world_size} "
-                  f"process(es) x {accum_steps} accumulation step(s); {steps_per_epoch} optimiser steps per epoch")
+
+def _distributed(model: OneBEV, runtime: Runtime) -> torch.nn.Module:
+    """``model`` under DistributedDataParallel when the job has several processes, else itself."""
+    if not runtime.distributed:
+        return model
+    # Every trainable parameter gets a gradient (the unused stage-0 outnorm is frozen, spec 1.1), so DDP
+    # needs no search for unused ones (an extra graph walk each step).
+    device = runtime.device
+    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+
+def _open_logs(run: _Run, *, resumed: bool) -> TensorBoardLog | None:
+    """Rank 0's logs: RUN/config.json (the run as it runs), the loss CSV and metrics.jsonl (cut back to the
+    checkpoint a resumed run starts from), and TensorBoard when it is installed."""
+    folder, data, progress = run.folder, run.data, run.progress
+    make_folder(folder)
+    record = {
+        "train": run.cfg.to_dict(), "data": str(data.folder), "dataset": data.dataset, "classes": data.classes,
+        "world_size": run.runtime.world_size, "device": str(run.runtime.device),
+        "steps_per_epoch": data.steps_per_epoch, "global_batch": data.global_batch, "accum_steps": data.accum_steps,
+        "torch": torch.__version__, "python": platform.python_version(),
+    }
+    write_text_atomic(folder / "config.json", json.dumps(record, indent=2) + "\n")
+    if resumed:
+        keep_log_rows(folder / LOSS_LOG, lambda row: int(row["step"]) <= progress.step, jsonl=False)
+        keep_log_rows(folder / METRICS_LOG, lambda row: row["epoch"] <= progress.epoch, jsonl=True)
+    if not (folder / LOSS_LOG).exists():
+        write_text_atomic(folder / LOSS_LOG, "epoch,step,loss,lr\n")
+    return open_tensorboard(folder)
+
+
+def _epochs(run: _Run) -> dict[str, Any]:
+    """Train, evaluate when due and checkpoint, epoch after epoch up to ``epochs``; returns the last evaluation."""
     summary: dict[str, Any] = {}
-    while epoch < cfg.epochs:
-        # ---- one epoch of training
-        sampler.set_epoch(epoch)
-        train_set.set_epoch(epoch)
-        model.train()
-        optimizer.zero_grad(set_to_none=True)
-        group_loss, rows, epoch_losses = 0.0, [], []
-        bar = reporter.progress(batches(loader), len(loader), f"epoch {epoch + 1}/{cfg.epochs}")
-        for micro, batch in enumerate(bar):
-            group_start = micro - micro % accum_steps
-            group_size = min(accum_steps, len(loader) - group_start)
-            last_micro = micro + 1 == group_start + group_size
-            images = batch["image"].to(device, non_blocking=True)
-            targets = batch["bev"].to(device, non_blocking=True)
-            sync = nullcontext() if last_micro or not runtime.distributed else model.no_sync()
-            with sync:
-                with autocast:
-                    logits = model(images)
-                loss = raw_model.loss(logits.float(), targets)  # fp32 focal loss (spec 1.5)
-                scaler.scale(loss / group_size).backward()
-            loss_value = float(all_reduce(loss.detach().clone(), runtime)) / runtime.world_size
-            if not math.isfinite(loss_value):
-                kept = f"{last_path} (after epoch {epoch}) is intact" if last_path.exists() else "no checkpoint yet"
-                raise TrainingDiverged(f"loss became {loss_value} at epoch {epoch + 1}, step {step + 1}: "
-                                       f"training stopped; {kept}")
-            group_loss += loss_value / group_size
-            if not last_micro:
-                continue
-            # ---- optimiser step: unscale (fp16), clip at 35, step, schedule per step
-            scaler.unscale_(optimizer)
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            scaler.step(optimizer)
-            scaler.update()
-            optimizer.zero_grad(set_to_none=True)
-            lr = optimizer.param_groups[0]["lr"]
-            scheduler.step()
-            step += 1
-            reporter.step({"loss": group_loss, "lr": lr})
-            rows.append(f"{epoch + 1},{step},{group_loss:.9g},{lr:.9g}\n")
-            epoch_losses.append(group_loss)
-            if tensorboard is not None:
-                tensorboard.add_scalar("train/loss", group_loss, step)
-                tensorboard.add_scalar("train/lr", lr, step)
-            group_loss = 0.0
-        epoch += 1
-        if master:
-            append_text(loss_log, "".join(rows))
-
-        # ---- evaluation (all ranks share the frames), rank 0 logs it
-        evaluated = val_set is not None and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs)
-        if evaluated:
-            scores, baseline = evaluate(raw_model, val_set, batch_size=cfg.eval_batch_size,
-                                        num_workers=cfg.num_workers, device=device, autocast=autocast,
-                                        prior=prior, runtime=runtime, reporter=reporter)
-            prior_scores = baseline.summary(classes)
-            summary = {"epoch": epoch, "step": step, **scores.summary(classes),
-                       "prior_miou@max": prior_scores["miou@max"], "prior_iou@max": prior_scores["iou@max"]}
-            reporter.info(f"epoch {epoch}: mean loss {sum(epoch_losses) / len(epoch_losses):.4f}, "
-                          f"val mIoU@max {100 * summary['miou@max']:.1f} (prior {100 * summary['prior_miou@max']:.1f})")
-            if master:
-                append_text(metrics_log, json.dumps(summary) + "\n")
-                if tensorboard is not None:
-                    tensorboard.add_scalar("val/miou@max", summary["miou@max"], step)
-
-        # ---- checkpoint: gather every rank's RNG state, rank 0 writes, the others wait
-        improved = evaluated and cfg.keep_best and summary["miou@max"] > best_miou
+    while run.progress.epoch < run.cfg.epochs:
+        losses = _train_epoch(run)
+        scores = _evaluate_epoch(run, losses)
+        improved = scores is not None and run.cfg.keep_best and scores["miou@max"] > run.progress.best_miou
         if improved:
-            best_miou = summary["miou@max"]
-        rng_states = [capture_rng()]
-        if runtime.distributed:
-            rng_states = [None] * runtime.world_size
-            dist.all_gather_object(rng_states, capture_rng())
-        if master:
-            state = {
-                "model": raw_model.state_dict(), "train_config": cfg.to_dict(),
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "scaler": scaler.state_dict(), "epoch": epoch, "step": step, "rng": rng_states,
-                "best_miou": best_miou, "classes": classes, "dataset": manifest["dataset"], "label_prior": prior,
-            }
-            # best.pt first: when a write fails, best.pt is never older than the best_miou last.pt records
-            if improved:
-                save_atomic(state, best_path)
-                copy_atomic(best_path, last_path)
-            else:
-                save_atomic(state, last_path)
-        if runtime.distributed:
-            dist.barrier()
-    if tensorboard is not None:
-        tensorboard.close()
-    return summary if master else {}
+            run.progress.best_miou = scores["miou@max"]
+        _save(run, improved=improved)
+        if scores is not None:
+            summary = scores
+    return summary
+
+
+def _train_epoch(run: _Run) -> list[float]:
+    """One epoch of optimiser steps, each over ``accum_steps`` micro-batches (the last step over what is left);
+    rank 0 appends their rows to RUN/train_log.csv at its end. Returns the steps' losses."""
+    data, progress = run.data, run.progress
+    data.sampler.set_epoch(progress.epoch)
+    data.train_set.set_epoch(progress.epoch)
+    run.network.train()
+    run.parts.optimizer.zero_grad(set_to_none=True)
+    group_loss, rows, losses = 0.0, [], []
+    micro_batches = len(data.loader)
+    bar = run.reporter.progress(batches(data.loader), micro_batches, f"epoch {progress.epoch + 1}/{run.cfg.epochs}")
+    for micro, batch in enumerate(bar):
+        group_start = micro - micro % data.accum_steps
+        group_size = min(data.accum_steps, micro_batches - group_start)
+        last_micro = micro + 1 == group_start + group_size
+        group_loss += _micro_step(run, batch, group_size, last_micro=last_micro) / group_size
+        if last_micro:
+            lr = _optimiser_step(run.parts, run.cfg.grad_clip)
+            progress.step += 1
+            rows.append(_log_step(run, group_loss, lr))
+            losses.append(group_loss)
+            group_loss = 0.0
+    progress.epoch += 1
+    if run.runtime.is_master:
+        append_text(run.folder / LOSS_LOG, "".join(rows))
+    return losses
+
+
+def _micro_step(run: _Run, batch: dict[str, torch.Tensor], group_size: int, *, last_micro: bool) -> float:
+    """Forward and backward of one micro-batch, its gradient a ``1 / group_size`` share of the step's (the ranks
+    sync on the group's last); returns its loss averaged over the ranks. A NaN or infinite loss stops the run."""
+    runtime, parts = run.runtime, run.parts
+    images = batch["image"].to(runtime.device, non_blocking=True)
+    targets = batch["bev"].to(runtime.device, non_blocking=True)
+    sync = nullcontext() if last_micro or not runtime.distributed else run.network.no_sync()
+    with sync:
+        with run.autocast:
+            logits = run.network(images)
+        loss = parts.model.loss(logits.float(), targets)  # fp32 focal loss (spec 1.5)
+        parts.scaler.scale(loss / group_size).backward()
+    value = float(all_reduce(loss.detach().clone(), runtime)) / runtime.world_size
+    if not math.isfinite(value):
+        last, epoch = run.folder / LAST, run.progress.epoch
+        kept = f"{last} (after epoch {epoch}) is intact" if last.exists() else "no checkpoint yet"
+        raise TrainingDiverged(f"loss became {value} at epoch {epoch + 1}, step {run.progress.step + 1}: "
+                               f"training stopped; {kept}")
+    return value
+
+
+def _optimiser_step(parts: _Optimisation, grad_clip: float) -> float:
+    """Unscale (fp16), clip the gradient norm at ``grad_clip`` (0: no clipping), step, then advance the schedule
+    (per optimiser step); returns the learning rate the step used."""
+    parts.scaler.unscale_(parts.optimizer)
+    if grad_clip:
+        torch.nn.utils.clip_grad_norm_(parts.model.parameters(), grad_clip)
+    parts.scaler.step(parts.optimizer)
+    parts.scaler.update()
+    parts.optimizer.zero_grad(set_to_none=True)
+    lr = parts.optimizer.param_groups[0]["lr"]
+    parts.scheduler.step()
+    return lr
+
+
+def _log_step(run: _Run, loss: float, lr: float) -> str:
+    """Show one optimiser step (progress display, TensorBoard); returns its RUN/train_log.csv row."""
+    step = run.progress.step
+    run.reporter.step({"loss": loss, "lr": lr})
+    if run.tensorboard is not None:
+        run.tensorboard.add_scalar("train/loss", loss, step)
+        run.tensorboard.add_scalar("train/lr", lr, step)
+    return f"{run.progress.epoch + 1},{step},{loss:.9g},{lr:.9g}\n"
+
+
+def _evaluate_epoch(run: _Run, losses: list[float]) -> dict[str, Any] | None:
+    """The validation summary when the epoch just done is due one (every ``eval_every``, and the last), else
+    None; all ranks share the frames, rank 0 appends it to RUN/metrics.jsonl."""
+    cfg, data, epoch, step = run.cfg, run.data, run.progress.epoch, run.progress.step
+    if data.val_set is None or not (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
+        return None
+    scores, baseline = evaluate(run.parts.model, data.val_set, batch_size=cfg.eval_batch_size,
+                                num_workers=cfg.num_workers, device=run.runtime.device, autocast=run.autocast,
+                                prior=run.progress.prior, runtime=run.runtime, reporter=run.reporter)
+    prior_scores = baseline.summary(data.classes)
+    summary = {"epoch": epoch, "step": step, **scores.summary(data.classes),
+               "prior_miou@max": prior_scores["miou@max"], "prior_iou@max": prior_scores["iou@max"]}
+    run.reporter.info(f"epoch {epoch}: mean loss {sum(losses) / len(losses):.4f}, "
+                      f"val mIoU@max {100 * summary['miou@max']:.1f} (prior {100 * summary['prior_miou@max']:.1f})")
+    if run.runtime.is_master:
+        append_text(run.folder / METRICS_LOG, json.dumps(summary) + "\n")
+        if run.tensorboard is not None:
+            run.tensorboard.add_scalar("val/miou@max", summary["miou@max"], step)
+    return summary
+
+
+def _save(run: _Run, *, improved: bool) -> None:
+    """Checkpoint the epoch: every rank's RNG state gathered, rank 0 writes RUN/last.pt (RUN/best.pt first and
+    copied when the validation mIoU improved), the others wait."""
+    rng = _rng_states(run.runtime)
+    if run.runtime.is_master:
+        parts, progress = run.parts, run.progress
+        checkpoint = Checkpoint(
+            model=parts.model.state_dict(), train_config=run.cfg, optimizer=parts.optimizer.state_dict(),
+            scheduler=parts.scheduler.state_dict(), scaler=parts.scaler.state_dict(), epoch=progress.epoch,
+            step=progress.step, rng=rng, best_miou=progress.best_miou, classes=run.data.classes,
+            dataset=run.data.dataset, label_prior=progress.prior)
+        last, best = run.folder / LAST, run.folder / BEST
+        # best.pt first: when a write fails, best.pt is never older than the best_miou last.pt records
+        if improved:
+            checkpoint.save(best)
+            copy_atomic(best, last)
+        else:
+            checkpoint.save(last)
+    if run.runtime.distributed:
+        dist.barrier()
+
+
+def _rng_states(runtime: Runtime) -> list[dict[str, Any]]:
+    """Every rank's generator states (:func:`capture_rng`), in rank order."""
+    if not runtime.distributed:
+        return [capture_rng()]
+    states: list[Any] = [None] * runtime.world_size
+    dist.all_gather_object(states, capture_rng())
+    return states

@@ -4,7 +4,7 @@ Stages, all driven by :func:`prepare_build` then :func:`run_build`:
 
 1. Plan before pixels: the source lists every frame of every split; frames are cut into shards of
    ``shard_size`` (split, index in split, frame ids). A fingerprint of source, options and frame ids
-   is checked against ``OUT/.build/plan.json``: a run (a resume, or another ``--part``) with a
+   is checked against ``OUT/.build/plan.json``: a run (a resume, or another part) with a
    different fingerprint is refused instead of mixing two builds in one OUT. Preparing writes
    nothing; the plan is recorded when the build starts.
 2. Part selection: the global ordinal of a shard is its position in the plan (splits in order);
@@ -14,7 +14,7 @@ Stages, all driven by :func:`prepare_build` then :func:`run_build`:
    by atomic rename, and receipts are written after the rename, so a killed build never leaves
    anything that passes this check half-written.
    Before the pixel work, :func:`check_free_space` compares the free space of OUT's file system with
-   :func:`estimate_build`, which builds a few frames in memory (``--dry-run`` prints that estimate).
+   :func:`estimate_build`, which builds a few frames in memory (a dry run prints that estimate).
 4. Each distinct rig's lookup table is built or loaded once (so workers never race to build one),
    then workers build whole shards (decode x6 -> stitch -> encode -> label per frame, with a reader
    thread fetching the next frames' files and a writer thread appending the previous frame), report
@@ -45,7 +45,7 @@ import cv2
 import numba
 import numpy as np
 
-from stitcher.errors import DataError, OneBevError
+from stitcher.errors import ConfigError, DataError, OneBevError
 from stitcher.formats.atomic import stale_temporaries, write_failure, write_text_atomic
 from stitcher.formats.codec import CODECS, decode_image_bytes, encode_panorama
 from stitcher.formats.inputs import read_bytes
@@ -90,15 +90,15 @@ class Part:
 
     def __post_init__(self) -> None:
         if not 0 <= self.index < self.count:
-            raise OneBevError(f"--part {self.index}/{self.count}: need 0 <= I < N")
+            raise ConfigError("part", f"{self.index}/{self.count}", "need 0 <= I < N")
 
     @classmethod
     def parse(cls, text: str) -> Part:
-        """``"I/N"`` -> Part(I, N); raises OneBevError naming ``--part`` otherwise."""
+        """``"I/N"`` -> Part(I, N); raises ConfigError (field ``part``) otherwise."""
         try:
             index, count = (int(v) for v in text.split("/"))
         except ValueError:
-            raise OneBevError(f"--part {text}: expected I/N with 0 <= I < N, e.g. 0/4") from None
+            raise ConfigError("part", text, "expected I/N with 0 <= I < N, e.g. 0/4") from None
         return cls(index, count)
 
     def selects(self, ordinal: int) -> bool:
@@ -107,7 +107,11 @@ class Part:
 
 @dataclass(frozen=True)
 class BuildOptions:
-    """Every user choice of a build. Only :meth:`content` (what ends up in the shards) is fingerprinted."""
+    """Every user choice of a build. Only :meth:`content` (what ends up in the shards) is fingerprinted.
+
+    Raises:
+        ConfigError: naming the first refused field.
+    """
 
     geometry: Geometry = PaperGeometry()
     codec: str = "jpeg"
@@ -118,21 +122,21 @@ class BuildOptions:
     workers: int = field(default_factory=available_cores)
     part: Part = Part()
     cache_dir: Path | None = None
-    cameras: CameraSubset | None = None  # --cameras; None stitches all six
+    cameras: CameraSubset | None = None  # None stitches every camera
 
     def __post_init__(self) -> None:
         if not isinstance(self.geometry, Geometry):
             raise TypeError(f"geometry must be a stitcher.stitching.geometry.Geometry (see resolve), got {self.geometry!r}")
         problems = {
-            "--codec": self.codec not in CODECS and f"choose from {', '.join(CODECS)}",
-            "--quality": not 1 <= self.quality <= 100 and "must be in 1..100",
-            "--shard-size": self.shard_size < 1 and "must be at least 1",
-            "--limit": self.limit is not None and self.limit < 1 and "must be at least 1",
-            "--workers": self.workers < 1 and "must be at least 1",
+            "codec": self.codec not in CODECS and f"choose from {', '.join(CODECS)}",
+            "quality": not 1 <= self.quality <= 100 and "must be in 1..100",
+            "shard_size": self.shard_size < 1 and "must be at least 1",
+            "limit": self.limit is not None and self.limit < 1 and "must be at least 1",
+            "workers": self.workers < 1 and "must be at least 1",
         }
-        for option, problem in problems.items():
+        for name, problem in problems.items():
             if problem:
-                raise OneBevError(f"{option} {getattr(self, option[2:].replace('-', '_'))}: {problem}")
+                raise ConfigError(name, getattr(self, name), problem)
 
     def content(self) -> dict[str, Any]:
         """The options that change shard contents (part, workers, skip_bad and caching do not)."""
@@ -279,7 +283,7 @@ def _check_plan(out_dir: Path, fingerprint: str, shards: list[ShardPlan], record
     if existing is not None and existing.get("fingerprint") != fingerprint:
         raise DataError(f"{out_dir}: holds a build with other input or options "
                         f"(plan {existing.get('fingerprint', '?')[:12]}, now {fingerprint[:12]}); "
-                        "use another --out or delete it")
+                        "build into another folder or delete it")
     if existing is None and record:
         _write_json(path, {"fingerprint": fingerprint, "shards": [
             {"file": s.relpath, "fingerprint": s.fingerprint, "frames": [f.frame_id for f in s.frames]}
@@ -318,13 +322,14 @@ def prepare_build(source: DataSource, out_dir: str | os.PathLike, *, options: Bu
                   splits: Sequence[str] | None = None) -> PreparedBuild:
     """Plan every shard, check OUT against the plan and find this part's incomplete shards (writes nothing).
 
-    Raises OneBevError for bad splits/options, an empty plan, or an OUT built with other options.
+    Raises ConfigError for unknown splits or splits without frames; DataError for bad input or an OUT
+    built with other options.
     """
     out = Path(out_dir).absolute()
     chosen = tuple(dict.fromkeys(splits)) if splits else source.default_splits()
     frames = source.plan(chosen, options.limit)
     if not any(frames.values()):
-        raise DataError(f"--splits {','.join(chosen)}: no frames to build in these splits")
+        raise ConfigError("splits", ",".join(chosen), "no frames to build in these splits")
     base = _digest([source.dataset, list(source.classes), _source_entry(source, chosen, options),
                     options.content()])
     shards = plan_shards(frames, options.shard_size, base)
@@ -565,7 +570,7 @@ def run_build(prepared: PreparedBuild, *, progress: Progress | None = None,
 
 
 def write_manifest_only(prepared: PreparedBuild) -> None:
-    """``--manifest-only``: write the manifest from the receipts; DataError if a shard is missing."""
+    """Only write the manifest, from the receipts (once every part has finished); DataError if a shard is missing."""
     receipts = {s.ordinal: _receipt(prepared.out_dir, s) for s in prepared.shards}
     missing = [s.relpath for s in prepared.shards if receipts[s.ordinal] is None]
     if missing:
@@ -725,4 +730,4 @@ def check_free_space(prepared: PreparedBuild, warn: Warn | None = None) -> None:
     if estimate.output_bytes - SPACE_CHECK_ERRORS * estimate.output_error > free:
         raise OneBevError(f"{prepared.out_dir}: needs about {format_bytes(estimate.output_bytes)} "
                           f"(± {format_bytes(estimate.output_error)}) for {estimate.frames} frames, its file "
-                          f"system has {format_bytes(free)} free; free space or pass --no-space-check")
+                          f"system has {format_bytes(free)} free")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 NUSCENES_CAMERAS = (
     "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT",
 )
@@ -15,11 +17,28 @@ NOMINAL_FOV_DEG = (110.0, 70.0, 70.0, 70.0, 70.0, 70.0)  # the paper's per-camer
 NUSCENES_CLASSES = (
     "drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider",
 )
-# --classes map+objects: channels appended after the map classes, each holding the boxes whose category
-# name starts with its prefix (vehicle.* as Lift-Splat-Shoot, so bicycles count and animals do not).
+# Object channels, appended after the map classes by a class set with objects, each holding the boxes whose
+# category name starts with its prefix (vehicle.* as Lift-Splat-Shoot, so bicycles count and animals do not).
 NUSCENES_OBJECT_PREFIXES = {"vehicle": "vehicle.", "pedestrian": "human.pedestrian."}
 NUSCENES_OBJECT_CLASSES = tuple(NUSCENES_OBJECT_PREFIXES)
-# nuScenes map expansion layers rasterised into each class, per --drivable-area choice.
+
+
+@dataclass(frozen=True)
+class ClassSet:
+    """What a nuScenes-360 class set labels: its channels in order, and whether annotated boxes are rasterised
+    into the object channels (``stitcher.sources.nuscenes_objects``)."""
+
+    classes: tuple[str, ...]
+    objects: bool
+
+
+CLASS_SETS = {
+    "map": ClassSet(NUSCENES_CLASSES, objects=False),
+    "map+objects": ClassSet(NUSCENES_CLASSES + NUSCENES_OBJECT_CLASSES, objects=True),
+}
+"""The nuScenes-360 class sets by name (the ``class_set`` of a build)."""
+
+# nuScenes map expansion layers rasterised into each class, per ``drivable_area`` choice.
 NUSCENES_CLASS_LAYERS = {
     "layer": {
         "drivable_area": ("drivable_area",),

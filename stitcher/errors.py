@@ -12,7 +12,7 @@ class DataError(OneBevError):
 
 
 class BadFrameError(DataError):
-    """One frame cannot be built (a missing or corrupt image, label, ...); ``--skip-bad`` skips it."""
+    """One frame cannot be built (a missing or corrupt image, label, ...); a build with ``skip_bad`` skips it."""
 
     def __init__(self, frame_id: str, reason: str):
         super().__init__(f"frame {frame_id}: {reason}")

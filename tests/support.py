@@ -4,8 +4,9 @@ Toy shard sets (the real shard format), hand-made nuScenes-360 shard sets, rando
 an independent box rasteriser for nuScenes objects, the one-line CLI failure check, the bounds within
 which our stitch reproduces the authors' panorama of the genuine frame (scene-0061), and a lookup table's
 stitch written plainly (:func:`reference_stitch`) that the library's kernels must equal bit for bit; a
-small real build of synthetic nuScenes data, the damage a bad disk or copy does to shard files, and small
-tmpfs file systems to fill up or make read-only.
+small real build of synthetic nuScenes data, the damage a bad disk or copy does to shard files, small
+tmpfs file systems to fill up or make read-only, and the OneBEV authors' mmengine checkpoints built from our
+networks.
 
 Reference bounds, measured (OpenCV 4.11, paper geometry): lossless (in memory or ``--codec png``) 53.0 dB
 PSNR with 738 of 5,760,000 pixels off by more than 5 grey levels in some channel; the default JPEG q95 path
@@ -20,6 +21,9 @@ import math
 import os
 import shutil
 import subprocess
+import sys
+import types
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -32,6 +36,7 @@ import torch
 from nuscenes.utils.data_classes import Box
 from pyquaternion import Quaternion
 
+from onebev_model import OneBEV, build_model
 from stitcher.build import BuildOptions, prepare_build, run_build
 from stitcher.classes import NUSCENES_CLASSES
 from stitcher.formats.shards import (ShardWriter, make_manifest, manifest_shards, read_manifest, shard_relpath,
@@ -412,3 +417,89 @@ def private_copy(source: Path, tmp_path: Path) -> Path:
     copy = tmp_path / "copy"
     shutil.copytree(source, copy)
     return copy
+
+
+# The OneBEV authors' mmengine checkpoints, made from our networks with an inverse key map written from the
+# authors' module names (``SegOneBEV``: ``Backbone_VSSM`` with ``patch_embed.0/2``, ``layers.i.blocks.j.norm/op``,
+# ``outnormI``; ``NeckOneBEV`` with ``linear_c2..4`` and ``linear_fuse``; ``ProcessorOneBEV`` with
+# ``bev_embedding`` and ``mvt.layers.L.{sampling,vssm}``, each MVT VSSM one stage ``layers.0``;
+# ``HeadOneBEV.layer``, an ``nn.Sequential`` of conv-BN-ReLU triples and the classifier), not with the
+# importer's map; beside the weights they hold objects of mmengine classes whose package is not installed.
+
+
+def authors_name(key: str, head_blocks: int) -> str:
+    """Our state-dict key -> the authors' (module names of their SegOneBEV, neck levels c2, c3, c4)."""
+    component, rest = key.split(".", 1)
+    if component == "backbone":
+        rest = rest.replace("patch_embed.proj.", "patch_embed.0.").replace("patch_embed.norm.", "patch_embed.2.")
+        rest = rest.replace(".ss2d.", ".op.")
+        if rest.startswith("out_norms."):
+            _, level, tail = rest.split(".", 2)
+            rest = f"outnorm{level}.{tail}"
+        return f"backbone.{rest}"
+    if component == "neck":
+        parts = rest.split(".")
+        return f"neck.linear_fuse.{parts[1]}" if parts[0] == "fuse" else f"neck.linear_c{int(parts[1]) + 2}.{parts[2]}"
+    if component == "view_transform":
+        if rest.startswith("bev_embedding."):
+            return f"view_trans.{rest}"
+        _, layer, tail = rest.split(".", 2)
+        for ours, theirs in (("vssm.patch_embed.proj.", "vssm.patch_embed.0."),
+                             ("vssm.patch_embed.norm.", "vssm.patch_embed.2."),
+                             ("vssm.blocks.", "vssm.layers.0.blocks."), (".ss2d.", ".op.")):
+            tail = tail.replace(ours, theirs)
+        return f"view_trans.mvt.layers.{layer}.{tail}"
+    assert component == "head", key
+    parts = rest.split(".")
+    block = int(parts[0])
+    if block == head_blocks:  # the 1x1 classifier after the conv-BN-ReLU triples
+        return f"head.layer.{3 * block}.{parts[1]}"
+    return f"head.layer.{3 * block + int(parts[1])}.{parts[2]}"
+
+
+def authors_state(model: torch.nn.Module) -> OrderedDict:
+    """``model``'s state dict under the authors' names."""
+    blocks = len(model.config.head_channels)
+    return OrderedDict((authors_name(key, blocks), tensor) for key, tensor in model.state_dict().items())
+
+
+def save_authors_checkpoint(path: Path, state: dict, **extra) -> Path:
+    """An mmengine-style checkpoint; its meta and message hub hold objects of (fake) mmengine classes."""
+    with pytest.MonkeyPatch.context() as patch:
+        modules = {name: types.ModuleType(name) for name in
+                   ("mmengine", "mmengine.logging", "mmengine.logging.history_buffer", "mmengine.config",
+                    "mmengine.config.config")}
+        for name, module in modules.items():
+            patch.setitem(sys.modules, name, module)
+
+        class HistoryBuffer:
+            def __init__(self):
+                self._log_history, self._count_history, self.max_length = np.arange(3.0), np.ones(3), 10
+
+        class ConfigDict(dict):
+            pass
+
+        for cls, module in ((HistoryBuffer, "mmengine.logging.history_buffer"), (ConfigDict, "mmengine.config.config")):
+            cls.__module__, cls.__qualname__ = module, cls.__name__
+            setattr(modules[module], cls.__name__, cls)
+        content = {
+            "meta": {"epoch": 50, "iter": 703250, "mmengine_version": "0.10.3", "seed": np.int64(1234),
+                     "dataset_meta": ConfigDict(classes=list(NUSCENES_CLASSES))},
+            "state_dict": state,
+            "message_hub": {"log_scalars": {"train/loss": HistoryBuffer()}, "runtime_info": {"epoch": 50}},
+            "optimizer": {"state": {}, "param_groups": [{"lr": 5e-4, "params": [0, 1]}]},
+            "param_schedulers": [{"base_lrs": [5e-4], "last_step": 703250}],
+            **extra,
+        }
+        torch.save(content, path)
+    return path
+
+
+def tiny_network() -> OneBEV:
+    """The ``onebev-tiny`` network (seed 0) with BN statistics as trained ones, not their initial values."""
+    torch.manual_seed(0)
+    model = build_model("onebev-tiny")
+    for buffer in model.buffers():
+        if buffer.is_floating_point():
+            buffer.uniform_(0.5, 1.5)
+    return model

@@ -2,7 +2,7 @@
 
 A file under its final name is therefore always complete, whoever reads it and whenever the writer
 was killed. The temporary name carries the host, the process and the thread, so writers on several
-machines sharing one folder (``--part`` jobs) or threads of one process never share a temporary
+machines sharing one folder (the parts of one build) or threads of one process never share a temporary
 file; two writers of the same file race only on the final ``os.replace``, which is atomic, so the
 file is one writer's whole content. Leftovers of killed writers are found by
 :func:`stale_temporaries`, which follows the same naming. A write the file system refuses (full,

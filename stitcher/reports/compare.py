@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from matplotlib.figure import Figure
 
-from stitcher.errors import DataError
+from stitcher.errors import ConfigError, DataError
 from stitcher.formats.codec import decode_panorama
 from stitcher.formats.shards import ShardReader, manifest_shards, read_manifest
 from stitcher.reports.preview import save_png
@@ -180,8 +180,9 @@ def compare_shard_sets(a: str | Path, b: str | Path, splits: Sequence[str] | Non
     """Compare shard set ``b`` against ``a`` split by split (``splits``: those named, else every common one).
 
     Raises:
-        DataError: a manifest is missing or invalid, the sets are of different datasets or classes, a
-            named split is in neither set, two frames share a pairing key, or paired panoramas differ in size.
+        ConfigError: a named split is in neither set (field ``splits``).
+        DataError: a manifest is missing or invalid, the sets are of different datasets or classes, two
+            frames share a pairing key, or paired panoramas differ in size.
     """
     a, b = Path(a), Path(b)
     manifest_a, manifest_b = read_manifest(a), read_manifest(b)
@@ -194,7 +195,7 @@ def compare_shard_sets(a: str | Path, b: str | Path, splits: Sequence[str] | Non
     chosen = list(splits) if splits else [s for s in in_a if s in in_b]
     unknown = [s for s in chosen if s not in in_a and s not in in_b]
     if unknown:
-        raise DataError(f"--split {unknown[0]}: in neither {a} ({', '.join(in_a)}) nor {b} ({', '.join(in_b)})")
+        raise ConfigError("splits", unknown[0], f"in neither {a} ({', '.join(in_a)}) nor {b} ({', '.join(in_b)})")
     compared = {}
     for split in chosen:
         frames_a = frame_index(a, manifest_a, split, key) if split in in_a else {}

@@ -22,7 +22,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from stitcher.errors import OneBevError
+from stitcher.errors import ConfigError, OneBevError
 from stitcher.formats.atomic import write_atomic
 from stitcher.formats.codec import decode_image_bytes
 from stitcher.formats.shards import ShardReader, manifest_shards, read_manifest
@@ -97,15 +97,14 @@ def preview_frame(out_dir: str | Path, split: str, index: int, out_path: str | P
     Returns the frame's id. Only the one shard holding the frame is opened.
 
     Raises:
-        OneBevError: an unknown split or an index outside the split; DataError for a bad manifest,
-            shard or panorama (naming the file).
+        ConfigError: an index outside the split.
+        DataError: an unknown split, a bad manifest, shard or panorama (naming the file).
     """
     manifest = read_manifest(out_dir)
     paths = manifest_shards(manifest, out_dir, split)
     frames = manifest["splits"][split]["frames"]
     if not 0 <= index < frames:
-        raise OneBevError(f"--index {index}: outside split {split} of {out_dir} "
-                          f"({frames} frames: 0..{frames - 1})")
+        raise ConfigError("index", index, f"outside split {split} of {out_dir} ({frames} frames: 0..{frames - 1})")
     for path, shard in zip(paths, manifest["splits"][split]["shards"]):  # always breaks: index < frames
         if index < shard["frames"]:
             break

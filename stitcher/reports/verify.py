@@ -20,14 +20,14 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
-from stitcher.errors import DataError, OneBevError
+from stitcher.classes import CLASS_SETS, DEEPACCIDENT_CLASSES
+from stitcher.errors import ConfigError, DataError
 from stitcher.formats.codec import decode_panorama
 from stitcher.formats.shards import MANIFEST_NAME, ShardReader, file_sha256, read_manifest
 
 # The class lists each benchmark can have; a dataset not named here is only checked for consistency.
 KNOWN_CLASSES = {
-    "nuscenes-360": (list(NUSCENES_CLASSES), [*NUSCENES_CLASSES, *NUSCENES_OBJECT_CLASSES]),
+    "nuscenes-360": tuple(list(class_set.classes) for class_set in CLASS_SETS.values()),
     "deepaccident-360": (list(DEEPACCIDENT_CLASSES),),
 }
 
@@ -212,11 +212,12 @@ def verify_shard_set(out_dir: str | Path, *, deep: bool = False, workers: int = 
         progress: told the frames checked (per frame with ``deep``, else per shard).
 
     Raises:
+        ConfigError: ``workers`` below 1.
         DataError: the manifest is missing or not a valid manifest (naming the file); every other
             problem is reported in the result.
     """
     if workers < 1:
-        raise OneBevError(f"--workers {workers}: must be at least 1")
+        raise ConfigError("workers", workers, "must be at least 1")
     out = Path(out_dir)
     manifest = read_manifest(out)
     bev = manifest["bev"]["size"]

@@ -41,7 +41,7 @@ class BevKey(NamedTuple):
     """What :meth:`DeepAccidentSource.labels` needs of a frame (``FrameRef.label_key``).
 
     ``calib_problem`` is set when the frame's calib could not be read at planning time: the frame
-    keeps its place in the plan (so ``--skip-bad`` can record it) with a stand-in rig, and its
+    keeps its place in the plan (so ``skip_bad`` can record it) with a stand-in rig, and its
     label raises this problem, so no panorama of it is written.
     """
 
@@ -74,11 +74,11 @@ class DeepAccidentSource(DataSource):
         geometry: the stitching geometry; its ``rig_convention`` picks the rig built from the calib
             files (``paper``: the authors' stitcher inputs, ``calibrated``: true camera->ego poses, see
             ``stitcher.sources.deepaccident_rig``), tagged so that no other geometry stitches it.
-        cameras: the cameras the build stitches (``--cameras``, default all); a dropped camera's images
+        cameras: the cameras the build stitches (None: all of them); a dropped camera's images
             are never opened, not even for its size.
 
     Raises:
-        DataError: naming the option or the missing root.
+        DataError: naming the missing root.
     """
 
     dataset = "deepaccident-360"
@@ -99,9 +99,9 @@ class DeepAccidentSource(DataSource):
     def plan(self, splits: Sequence[str], limit: int | None = None) -> dict[str, list[FrameRef]]:
         """Every ego_vehicle frame of each split: scenarios in split-file order, frames by number.
 
-        Raises DataError for an unknown split, a missing or malformed split file, a listed scenario
-        without a label folder, an unexpected file in a label folder, unreadable images in every
-        frame (the image size comes from the first readable frame) or a scenario none of whose
+        Raises ConfigError for an unknown split; DataError for a missing or malformed split file, a
+        listed scenario without a label folder, an unexpected file in a label folder, unreadable images
+        in every frame (the image size comes from the first readable frame) or a scenario none of whose
         calib files can be read.
         """
         listed = {split: self.layout.frames(split, limit) for split in splits}

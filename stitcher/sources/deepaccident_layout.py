@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from stitcher.classes import DEEPACCIDENT_CAMERAS
-from stitcher.errors import DataError
+from stitcher.errors import ConfigError, DataError
 
 SPLIT_FILES = {"train": "train.txt", "val": "val.txt", "test": "test.txt",
                "mini_train": "train_mini.txt", "mini_val": "val_mini.txt"}
@@ -107,7 +107,7 @@ class DeepAccidentLayout:
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).absolute()
         if not self.root.is_dir():
-            raise DataError(f"--root {self.root}: not a directory")
+            raise DataError(f"{self.root}: not a directory")
 
     def splits(self) -> list[str]:
         """The splits whose file this root has, in ``SPLIT_FILES`` order."""
@@ -118,10 +118,11 @@ class DeepAccidentLayout:
         """The split file of ``split``, from ``ROOT/`` or ``ROOT/split_txt_files/``.
 
         Raises:
-            DataError: for an unknown split, or naming every place looked in when none has the file.
+            ConfigError: an unknown split.
+            DataError: naming every place looked in when none has the file.
         """
         if split not in SPLIT_FILES:
-            raise DataError(f"--splits {split}: not a DeepAccident split (choose from {', '.join(SPLIT_FILES)})")
+            raise ConfigError("splits", split, f"not a DeepAccident split (choose from {', '.join(SPLIT_FILES)})")
         places = [self.root / folder / SPLIT_FILES[split] for folder in SPLIT_FOLDERS]
         for path in places:
             if path.is_file():

@@ -23,7 +23,7 @@ from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
-from stitcher.errors import BadFrameError, DataError
+from stitcher.errors import BadFrameError, ConfigError, DataError
 from stitcher.sources.base import NUSCENES_BEV, DataSource, FrameRef
 from stitcher.sources.nuscenes_map import MapGeometryError, MapRepairs, rasterizer_for
 from stitcher.sources.nuscenes_objects import ObjectLabels, frame_boxes, rasterize_boxes
@@ -59,11 +59,12 @@ def _pose_matrix(record: Mapping[str, Any]) -> np.ndarray:
 
 
 def _check_layout(root: Path, version: str) -> None:
-    """Raise DataError naming the first missing piece of ``<root>/<version>/<table>.json``."""
+    """Raise ConfigError for an unknown version, else DataError naming the first missing piece of
+    ``<root>/<version>/<table>.json``."""
     if version not in VERSION_SPLITS:
-        raise DataError(f"--version {version}: unknown nuScenes version (choose from {', '.join(VERSION_SPLITS)})")
+        raise ConfigError("version", version, f"unknown nuScenes version (choose from {', '.join(VERSION_SPLITS)})")
     if not root.is_dir():
-        raise DataError(f"--root {root}: not a directory")
+        raise DataError(f"{root}: not a directory")
     table_root = root / version
     if not table_root.is_dir():
         found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
@@ -123,10 +124,12 @@ class NuScenesSource(DataSource):
         version: ``v1.0-trainval``, ``v1.0-mini`` or ``v1.0-test``.
         drivable_area: ``layer`` (the devkit's drivable_area layer, as the released dataset) or
             ``segments`` (road_segment + lane, as the paper's text).
-        objects: None for the six map classes; else ``NUSCENES_OBJECT_CLASSES`` are appended, made from
-            the key frame's annotated boxes as ``objects`` selects (``stitcher.sources.nuscenes_objects``).
+        objects: the object options of a class set with objects (``object_labels``): then
+            ``NUSCENES_OBJECT_CLASSES`` are appended, made from the key frame's annotated boxes as
+            ``objects`` selects (``stitcher.sources.nuscenes_objects``); None for the six map classes.
 
     Raises:
+        ConfigError: naming the refused ``version`` or ``drivable_area``.
         DataError: naming the missing or unreadable folder/table.
     """
 
@@ -137,7 +140,7 @@ class NuScenesSource(DataSource):
     def __init__(self, root: str | os.PathLike, version: str, *, drivable_area: str = "layer",
                  objects: ObjectLabels | None = None):
         if drivable_area not in NUSCENES_CLASS_LAYERS:
-            raise DataError(f"--drivable-area {drivable_area}: choose from {', '.join(NUSCENES_CLASS_LAYERS)}")
+            raise ConfigError("drivable_area", drivable_area, f"choose from {', '.join(NUSCENES_CLASS_LAYERS)}")
         self.root = Path(root).absolute()
         self.version = version
         self.drivable_area = drivable_area
@@ -158,9 +161,9 @@ class NuScenesSource(DataSource):
     def plan(self, splits: Sequence[str], limit: int | None = None) -> dict[str, list[FrameRef]]:
         """Key frames of each split, scenes in the split's order and samples in time order.
 
-        Raises DataError for a split the version lacks, a key frame without all six cameras and
-        LIDAR_TOP, or a map expansion file missing or unreadable for a location in use. Each map in
-        use is loaded here once, so a broken map stops the build before any frame and the polygons
+        Raises ConfigError for a split the version lacks, DataError for a key frame without all six
+        cameras and LIDAR_TOP, or a map expansion file missing or unreadable for a location in use. Each
+        map in use is loaded here once, so a broken map stops the build before any frame and the polygons
         repaired at load (``map_repairs``) are known to the manifest and the summary.
         """
         if self._nusc is None:
@@ -168,8 +171,8 @@ class NuScenesSource(DataSource):
         scene_names = create_splits_scenes()
         for split in splits:
             if split not in self.default_splits():
-                raise DataError(f"--splits {split}: not a split of {self.version} "
-                                f"(choose from {', '.join(self.default_splits())})")
+                raise ConfigError("splits", split, f"not a split of {self.version} "
+                                                   f"(choose from {', '.join(self.default_splits())})")
         samples_by_scene: dict[str, list[dict]] = defaultdict(list)
         for sample in self._nusc.sample:
             samples_by_scene[sample["scene_token"]].append(sample)
@@ -219,7 +222,7 @@ class NuScenesSource(DataSource):
         """(C, 200, 200) uint8 label of the frame's 100 m patch around LIDAR_TOP (DESIGN.md section 3).
 
         The six map classes, then (map+objects) the object classes in the same grid. A map record
-        shapely fails on near the patch is this frame's BadFrameError (``--skip-bad``).
+        shapely fails on near the patch is this frame's BadFrameError (``skip_bad`` skips it).
         """
         location, lidar2global, boxes = frame.label_key
         pose = np.asarray(lidar2global)

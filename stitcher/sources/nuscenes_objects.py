@@ -1,8 +1,8 @@
 """nuScenes-360 object channels: a key frame's annotated 3-D boxes as filled footprints on the BEV grid.
 
-``--classes map+objects`` appends ``NUSCENES_OBJECT_CLASSES`` (vehicle, pedestrian) after the six map
-classes. A box belongs to the class whose prefix starts its category name (``vehicle.`` as in
-Lift-Splat-Shoot, so ``vehicle.bicycle`` counts and ``animal`` does not); boxes whose nuScenes
+A class set with objects (``map+objects``, see ``CLASS_SETS``) appends ``NUSCENES_OBJECT_CLASSES`` (vehicle,
+pedestrian) after the six map classes. A box belongs to the class whose prefix starts its category name
+(``vehicle.`` as in Lift-Splat-Shoot, so ``vehicle.bicycle`` counts and ``animal`` does not); boxes whose nuScenes
 visibility token (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 % visible) is below the chosen minimum
 are dropped (Cross-View Transformers' vehicle benchmark uses 2).
 
@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
-from stitcher.classes import NUSCENES_OBJECT_CLASSES, NUSCENES_OBJECT_PREFIXES
-from stitcher.errors import DataError
+from stitcher.classes import CLASS_SETS, NUSCENES_OBJECT_CLASSES, NUSCENES_OBJECT_PREFIXES
+from stitcher.errors import ConfigError, DataError
 from stitcher.sources.nuscenes_map import CANVAS, PATCH_SIZE_M, lidar_patch
 
 VISIBILITY_LEVELS = (1, 2, 3, 4)
@@ -36,21 +36,47 @@ CLASS, X, Y, WIDTH, LENGTH, YAW = range(6)
 
 @dataclass(frozen=True)
 class ObjectLabels:
-    """The ``--classes map+objects`` choice: which annotated boxes the object channels hold.
+    """The object options of a class set with objects: which annotated boxes the object channels hold.
 
     Attributes:
         min_visibility: the lowest nuScenes visibility token kept (1 keeps every box).
+
+    Raises:
+        ConfigError: ``min_visibility`` is not a visibility level.
     """
 
     min_visibility: int = 1
 
     def __post_init__(self) -> None:
         if self.min_visibility not in VISIBILITY_LEVELS:
-            raise DataError(f"--min-visibility {self.min_visibility}: choose from 1, 2, 3, 4")
+            raise ConfigError("min_visibility", self.min_visibility,
+                              f"choose from {', '.join(map(str, VISIBILITY_LEVELS))}")
 
     def describe(self) -> dict[str, Any]:
         """The manifest's record of this choice."""
         return {"classes": list(NUSCENES_OBJECT_CLASSES), "min_visibility": self.min_visibility}
+
+
+def object_labels(class_set: str, min_visibility: int | None = None) -> ObjectLabels | None:
+    """The object options the class set ``class_set`` (a name of ``CLASS_SETS``) implies, checked once here.
+
+    Args:
+        class_set: ``map`` (None: no object channels) or ``map+objects``.
+        min_visibility: the lowest visibility token kept; None keeps :class:`ObjectLabels`' default.
+
+    Raises:
+        ConfigError: an unknown class set, a ``min_visibility`` that is no visibility level, or one given
+            for a class set without objects (where it would be silently ignored).
+    """
+    if class_set not in CLASS_SETS:
+        raise ConfigError("class_set", class_set, f"choose from {', '.join(CLASS_SETS)}")
+    if not CLASS_SETS[class_set].objects:
+        if min_visibility is not None:
+            with_objects = [name for name, chosen in CLASS_SETS.items() if chosen.objects]
+            raise ConfigError("min_visibility", min_visibility,
+                              f"needs a class set with objects ({', '.join(with_objects)})")
+        return None
+    return ObjectLabels() if min_visibility is None else ObjectLabels(min_visibility)
 
 
 def object_class(category: str) -> int | None:

@@ -12,7 +12,8 @@ order (the authors transpose ``get_map_mask`` as we do) and class order.
 
 The panorama bytes go into the shards unchanged: only the JPEG header (600x9600, 3 channels) and the
 end-of-image marker are checked, nothing is decoded, so an import runs at disk speed. The authors'
-stitcher is the ``paper`` geometry written as JPEG quality 95, which is what the manifest records.
+stitcher is the ``paper`` geometry written as JPEG quality 95: since the bytes are copied, these are facts
+of the release (:class:`ReleaseSource`'s ``geometry``, ``codec`` and ``quality``), which the manifest records.
 """
 
 from __future__ import annotations
@@ -22,18 +23,19 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import h5py
 import numpy as np
 
 from stitcher.classes import DEEPACCIDENT_CLASSES, NUSCENES_CLASSES
-from stitcher.errors import BadFrameError, DataError
+from stitcher.errors import BadFrameError, ConfigError, DataError
 from stitcher.formats import safe_pickle
 from stitcher.formats.h5deflate import deflate_layout, inflate
 from stitcher.formats.inputs import read_bytes
 from stitcher.formats.jpeg import read_jpeg_frame
 from stitcher.sources.base import DEEPACCIDENT_BEV, NUSCENES_BEV, BevGrid, DataSource, FrameRef
+from stitcher.stitching.geometry import Geometry, PaperGeometry
 from stitcher.stitching.panorama import PANO_HEIGHT, PANO_WIDTH
 
 SPLITS = ("train", "val", "test")
@@ -91,7 +93,7 @@ def _detect_layout(root: Path) -> ReleaseLayout:
              if any((root / layout.info_name(split)).is_file() for split in SPLITS)]
     if len(found) != 1:
         what = "info pickles of both releases" if found else "no *_infos_<split>_mmengine.pkl"
-        raise DataError(f"--root {root}: {what}; name the release with --dataset ({', '.join(LAYOUTS)})")
+        raise DataError(f"{root}: {what}; name its dataset ({' or '.join(LAYOUTS)})")
     return found[0]
 
 
@@ -103,15 +105,22 @@ class ReleaseSource(DataSource):
         dataset: ``nuscenes-360`` or ``deepaccident-360``; None picks the one whose info pickles exist.
 
     Raises:
-        DataError: naming the option or the folder.
+        ConfigError: an unknown ``dataset``.
+        DataError: naming the folder.
     """
+
+    # The build options the release fixes: the authors' stitcher is the paper geometry, written by
+    # cv2.imwrite at its default JPEG quality, and an import copies those bytes.
+    geometry: ClassVar[Geometry] = PaperGeometry()
+    codec: ClassVar[str] = "jpeg"
+    quality: ClassVar[int] = 95
 
     def __init__(self, root: str | os.PathLike, dataset: str | None = None):
         self.root = Path(root).absolute()
         if not self.root.is_dir():
-            raise DataError(f"--root {self.root}: not a directory")
+            raise DataError(f"{self.root}: not a directory")
         if dataset is not None and dataset not in LAYOUTS:
-            raise DataError(f"--dataset {dataset}: choose from {', '.join(LAYOUTS)}")
+            raise ConfigError("dataset", dataset, f"choose from {', '.join(LAYOUTS)}")
         self.layout = LAYOUTS[dataset] if dataset else _detect_layout(self.root)
         self.dataset = self.layout.dataset
         self.classes = self.layout.classes
@@ -120,19 +129,19 @@ class ReleaseSource(DataSource):
     def default_splits(self) -> tuple[str, ...]:
         splits = tuple(split for split in SPLITS if (self.root / split).is_dir())
         if not splits:
-            raise DataError(f"--root {self.root}: no {', '.join(s + '/' for s in SPLITS)} folder of panoramas")
+            raise DataError(f"{self.root}: no {', '.join(s + '/' for s in SPLITS)} folder of panoramas")
         return splits
 
     def plan(self, splits: Sequence[str], limit: int | None = None) -> dict[str, list[FrameRef]]:
         """Every panorama of each split folder, in scene then time order (first ``limit`` per split).
 
-        Raises DataError for an unknown split, a missing folder or info pickle, a class list other
-        than ours, or a file name that is not of the release's form.
+        Raises ConfigError for an unknown split; DataError for a missing folder or info pickle, a class
+        list other than ours, or a file name that is not of the release's form.
         """
         plan = {}
         for split in splits:
             if split not in SPLITS:
-                raise DataError(f"--splits {split}: a release has the splits {', '.join(SPLITS)}")
+                raise ConfigError("splits", split, f"a release has the splits {', '.join(SPLITS)}")
             folder = self.root / split
             if not folder.is_dir():
                 raise DataError(f"{folder}: missing split folder of the release")

@@ -1,4 +1,4 @@
-"""``--cameras``: the cameras of the rig a build stitches, the others dropped as if they had failed.
+"""The cameras of the rig a build stitches, the others dropped as if they had failed.
 
 A subset keeps the rig whole (the paper geometry measures every camera against C4, CAM_FRONT, which
 may itself be dropped) and only leaves the dropped cameras out of the lookup table: where a kept and a
@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from stitcher.errors import OneBevError
+from stitcher.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -30,16 +30,16 @@ class CameraSubset:
 
     @classmethod
     def parse(cls, text: str | None, names: Sequence[str]) -> CameraSubset:
-        """The ``--cameras NAME,...`` choice among ``names``; None or empty text keeps all of them.
+        """The cameras chosen as text ``NAME,...`` among ``names``; None or empty text keeps all of them.
 
         Raises:
-            OneBevError: naming the first unknown camera and listing the valid ones.
+            ConfigError: naming the field ``cameras`` and the first unknown camera, listing the valid ones.
         """
         names = tuple(names)
         chosen = [part.strip() for part in (text or "").split(",") if part.strip()]
         for name in chosen:
             if name not in names:
-                raise OneBevError(f"--cameras {name}: unknown camera (valid: {', '.join(names)})")
+                raise ConfigError("cameras", name, f"unknown camera (valid: {', '.join(names)})")
         kept = tuple(sorted({names.index(name) for name in chosen})) or tuple(range(len(names)))
         return cls(names, kept)
 

@@ -1,10 +1,11 @@
-"""The stitching geometries as typed objects: the one place a ``--geometry`` choice is resolved.
+"""The stitching geometries as typed objects: the one place a geometry choice is resolved.
 
 A geometry is a frozen (hashable) dataclass that carries everything the choice implies: its name,
 how each camera samples the panorama, the rig convention it needs (DeepAccident builds a different
 rig for each geometry), the tag that tells its lookup-table cache files apart, its own parameters
 (the calibrated sphere radius) and what the build fingerprint and the manifest record of it.
-:func:`resolve` turns the command-line strings into one; everything below the CLI takes the object.
+:func:`resolve` turns a geometry name and a sphere radius (text or metres) into one; everything below the
+CLI takes the object.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from stitcher.errors import CalibrationError, OneBevError
+from stitcher.errors import CalibrationError, ConfigError
 from stitcher.stitching import geometry_calibrated, geometry_paper
 from stitcher.stitching.camera import Rig
 from stitcher.stitching.panorama import CameraSampling
@@ -94,7 +95,7 @@ class PaperGeometry(Geometry):
         if not geometry_paper.is_dataset_rig(rig):
             raise CalibrationError(f"the {self.name!r} geometry is defined for the six-camera nuScenes and "
                                    f"DeepAccident rigs only (six pinhole cameras, C4 in front), not this rig "
-                                   f"of {len(rig)} cameras; use --geometry calibrated")
+                                   f"of {len(rig)} cameras; use the calibrated geometry")
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ class CalibratedGeometry(Geometry):
     only, no parallax for far scenes), feathered blend (``stitcher.stitching.geometry_calibrated``).
 
     Raises:
-        OneBevError: naming ``--sphere-radius`` unless the radius is positive (or ``inf``).
+        ConfigError: naming the field ``sphere_radius`` unless the radius is positive (or ``inf``).
     """
 
     sphere_radius_m: float = DEFAULT_SPHERE_RADIUS_M
@@ -113,7 +114,7 @@ class CalibratedGeometry(Geometry):
     def __post_init__(self) -> None:
         radius = self.sphere_radius_m
         if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not radius > 0:
-            raise OneBevError(f"--sphere-radius {radius}: must be a positive number of metres or inf")
+            raise ConfigError("sphere_radius", radius, "must be a positive number of metres or inf")
         object.__setattr__(self, "sphere_radius_m", float(radius))
 
     def sampling(self, rig: Rig, index: int, pano_size: tuple[int, int], columns: np.ndarray) -> CameraSampling:
@@ -131,30 +132,31 @@ class CalibratedGeometry(Geometry):
 
 
 GEOMETRIES: dict[str, type[Geometry]] = {"paper": PaperGeometry, "calibrated": CalibratedGeometry}
-"""Registry: ``--geometry`` name -> geometry class."""
+"""Registry: geometry name -> geometry class."""
 GEOMETRY_NAMES = tuple(GEOMETRIES)
 
 
 def resolve(name: str, sphere_radius: str | float | None = None) -> Geometry:
-    """The geometry the user chose: ``--geometry`` name and ``--sphere-radius`` (text or metres).
+    """The geometry the user chose: its ``name`` and ``sphere_radius`` (text or metres), checked here once.
 
     ``sphere_radius`` None means the geometry's default; it is accepted for ``calibrated`` only
     (``paper`` has no sphere radius, so giving one is refused rather than silently ignored). Text is
     a number of metres or ``inf``.
 
     Raises:
-        OneBevError: naming the option for an unknown name, unparsable or non-positive radius
-            (0, negative, nan), or a radius given with ``paper``.
+        ConfigError: naming the field (``geometry`` or ``sphere_radius``) for an unknown name, an
+            unparsable or non-positive radius (0, negative, nan), or a radius given with ``paper``.
     """
     if name not in GEOMETRIES:
-        raise OneBevError(f"--geometry {name}: choose from {', '.join(GEOMETRY_NAMES)}")
+        raise ConfigError("geometry", name, f"choose from {', '.join(GEOMETRY_NAMES)}")
     if sphere_radius is None:
         return GEOMETRIES[name]()
     if name != CalibratedGeometry.name:
-        raise OneBevError(f"--sphere-radius {sphere_radius}: only --geometry calibrated has a sphere radius")
+        raise ConfigError("sphere_radius", sphere_radius,
+                          f"only the {CalibratedGeometry.name} geometry has a sphere radius")
     if isinstance(sphere_radius, str):
         try:
             sphere_radius = float(sphere_radius)
         except ValueError:
-            raise OneBevError(f"--sphere-radius {sphere_radius}: not a number of metres (or inf)") from None
+            raise ConfigError("sphere_radius", sphere_radius, "not a number of metres (or inf)") from None
     return CalibratedGeometry(sphere_radius)

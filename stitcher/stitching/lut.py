@@ -8,7 +8,7 @@ float sampling positions and recomputed exactly after the fast pass.
 
 Tables are cached in memory (a few, least recently used) and on disk as ``.npz`` files keyed by
 the rig fingerprint, the geometry with its parameters, the panorama size and the cameras kept
-(``--cameras``: a dropped camera is left out of the table, so a pixel only it saw stays black),
+(a ``CameraSubset``: a dropped camera is left out of the table, so a pixel only it saw stays black),
 written to a temporary name and renamed so that processes racing on the same table never see a
 partial file.
 """

@@ -22,7 +22,7 @@ from typing import Any
 import cv2
 import numba
 
-from stitcher.errors import DataError
+from stitcher.errors import ConfigError, DataError
 from stitcher.formats.atomic import make_folder, write_bytes_atomic, write_text_atomic
 from stitcher.formats.codec import CODECS, decode_image, encode_panorama
 from stitcher.stitching.camera import Rig
@@ -87,7 +87,7 @@ def find_frames(rig: Rig, images_dir: Path, skip_bad: bool = False) -> StitchPla
         if missing:
             reason = f"frame {frame}: no image for camera {missing[0]} in {images_dir / missing[0]}"
             if not skip_bad:
-                raise DataError(f"{reason} (--skip-bad skips such frames)")
+                raise DataError(f"{reason} (such frames can be skipped)")
             skipped.append((frame, reason))
             continue
         frames[frame] = tuple(images[frame] for images in found)
@@ -112,7 +112,7 @@ def check_plan(out_dir: Path, record: dict[str, Any]) -> None:
             key = next((k for k in record if not isinstance(earlier, dict) or earlier.get(k) != record[k]), "plan")
             before = earlier.get(key) if isinstance(earlier, dict) else "unreadable"
             raise DataError(f"{out_dir}: panoramas of another run ({key} {before!r}, now {record[key]!r}); "
-                            f"use another --out or remove it")
+                            f"write into another folder or remove it")
         return
     make_folder(out_dir)
     write_text_atomic(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
@@ -163,10 +163,11 @@ def stitch_folder(rig: Rig, images_dir: Path, out_dir: Path, options: StitchOpti
     stitch the frames. A bad frame stops the run (panoramas written so far stay) unless ``skip_bad``.
 
     Raises:
+        ConfigError: an unknown codec.
         DataError: a bad folder, image or earlier run (see :func:`find_frames`, :func:`check_plan`).
     """
     if options.codec not in CODECS:
-        raise DataError(f"--codec {options.codec}: choose from {', '.join(CODECS)}")
+        raise ConfigError("codec", options.codec, f"choose from {', '.join(CODECS)}")
     plan = find_frames(rig, images_dir, options.skip_bad)
     check_plan(out_dir, options.plan_record(rig))
     table = get_lookup_table(rig, options.geometry, cache_dir=options.cache_dir, on_cache_error=lambda error: None)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from stitcher.classes import DEEPACCIDENT_CAMERAS
-from stitcher.errors import OneBevError
+from stitcher.errors import ConfigError
 from stitcher.stitching.camera import Camera
 from stitcher.synth.files import write_bytes, write_image, write_npz, write_pickle
 from stitcher.synth.raster import top_view_rasters
@@ -207,14 +207,20 @@ def make_deepaccident(out_dir: str | Path, *, seed: int = 0,
     Returns:
         ``{"root", "scenarios", "frames", "splits": {split: [scenario, ...]}}`` (twins are two
         scenarios of one name).
+
+    Raises:
+        ConfigError: naming the first refused argument (a count, size or frame number out of range).
     """
     splits = dict(scenarios_per_split or {"train": 2, "val": 1})
     if any(n < 0 for n in splits.values()) or not sum(splits.values()):
-        raise OneBevError(f"--scenarios {splits}: need a non-negative count per split and at least one scenario")
+        raise ConfigError("scenarios_per_split", splits,
+                          "need a non-negative count per split and at least one scenario")
     if frames_per_scenario < 1 or frames_per_scenario > 999:
-        raise OneBevError(f"--frames-per-scenario {frames_per_scenario}: must be in 1..999")
-    if min(image_size) < 8 or bev_size < 10:
-        raise OneBevError("--image-size/--bev-size: images need at least 8 pixels a side, BEV at least 10")
+        raise ConfigError("frames_per_scenario", frames_per_scenario, "must be in 1..999")
+    if min(image_size) < 8:
+        raise ConfigError("image_size", f"{image_size[0]}x{image_size[1]}", "both sides must be at least 8 pixels")
+    if bev_size < 10:
+        raise ConfigError("bev_size", bev_size, "must be at least 10 pixels")
     out = Path(out_dir)
     world = make_world(WORLD_LOCATION, seed)
     writer = _ScenarioWriter(out, world, tuple(image_size), bev_size, as_shipped)

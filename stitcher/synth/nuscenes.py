@@ -32,7 +32,7 @@ import numpy as np
 from pyquaternion import Quaternion
 
 from stitcher.classes import NUSCENES_CAMERAS, REFERENCE_CAMERA_INDEX
-from stitcher.errors import OneBevError
+from stitcher.errors import ConfigError, OneBevError
 from stitcher.stitching.camera import Rig
 from stitcher.synth.files import write_bytes, write_image, write_json
 from stitcher.synth.map_json import map_expansion
@@ -88,20 +88,20 @@ def scene_names(version: str, scenes: int | None = None) -> list[str]:
     """Scene names of ``version`` from ``nuscenes.utils.splits`` (train first, then val).
 
     mini: all 10 by default; trainval: 4 train + 2 val by default, about a third val for N;
-    test: 2 test scenes by default.
+    test: 2 test scenes by default. Raises ConfigError for an unknown version or scene count out of range.
     """
     splits = _devkit_splits()
     if version not in VERSIONS:
-        raise OneBevError(f"--version {version}: choose one of {', '.join(VERSIONS)}")
+        raise ConfigError("version", version, f"choose one of {', '.join(VERSIONS)}")
     if scenes is not None and scenes < 1:
-        raise OneBevError(f"--scenes {scenes}: need at least one scene")
+        raise ConfigError("scenes", scenes, "need at least one scene")
     if version == "v1.0-test":
         return list(splits.test[: scenes or 2])
     train, val = (splits.mini_train, splits.mini_val) if version == "v1.0-mini" else (splits.train, splits.val)
     if scenes is None:
         scenes = len(train) + len(val) if version == "v1.0-mini" else 6
     if scenes > len(train) + len(val):
-        raise OneBevError(f"--scenes {scenes}: {version} has only {len(train) + len(val)} scene names")
+        raise ConfigError("scenes", scenes, f"{version} has only {len(train) + len(val)} scene names")
     n_val = min(len(val), max(1 if scenes > 1 else 0, round(scenes / 3)))
     if version == "v1.0-mini" and scenes == len(train) + len(val):
         n_val = len(val)
@@ -337,11 +337,14 @@ def make_nuscenes(out_dir: str | Path, *, seed: int = 0, version: str = "v1.0-mi
 
     Returns:
         ``{"root", "version", "scenes", "samples", "locations"}`` (counts and the sorted locations).
+
+    Raises:
+        ConfigError: naming the first refused argument (version, scene or frame count, image size).
     """
     if frames_per_scene < 1:
-        raise OneBevError(f"--frames-per-scene {frames_per_scene}: need at least one frame")
+        raise ConfigError("frames_per_scene", frames_per_scene, "need at least one frame")
     if min(image_size) < 8:
-        raise OneBevError(f"--image-size {image_size[0]}x{image_size[1]}: both sides must be at least 8 pixels")
+        raise ConfigError("image_size", f"{image_size[0]}x{image_size[1]}", "both sides must be at least 8 pixels")
     plans = _plan(scene_names(version, scenes))
     out = Path(out_dir)
     used = sorted({plan.location for plan in plans})

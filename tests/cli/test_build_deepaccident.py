@@ -138,7 +138,8 @@ def test_sphere_radius_of_a_calibrated_build(synth_root, tmp_path) -> None:
     manifest = read_manifest(out)
     assert manifest["panorama"]["sphere_radius_m"] == "inf" and manifest["source"]["rig"] == "calibrated"
     refused = build(synth_root, tmp_path / "other", "--sphere-radius", "inf")
-    assert refused.exit_code == 2 and "--sphere-radius inf: only --geometry calibrated" in refused.output
+    assert refused.exit_code == 2
+    assert refused.output.strip() == "Error: --sphere-radius inf: only the calibrated geometry has a sphere radius"
 
 
 def test_limit(synth_root, tmp_path) -> None:

@@ -207,9 +207,10 @@ def test_map_and_objects_build(synth_root, devkit, reference_build, tmp_path) ->
 
 def test_object_options_are_checked_at_the_edge(synth_root, tmp_path) -> None:
     result = build(*common(synth_root, tmp_path / "out", "--min-visibility", "2"))
-    assert result.exit_code == 2 and result.output.strip() == "Error: --min-visibility 2: needs --classes map+objects"
+    assert result.exit_code == 2 and result.output.strip() == ("Error: --min-visibility 2: needs a class set with "
+                                                               "objects (map+objects)")
     result = build(*common(synth_root, tmp_path / "out", "--classes", "map+objects", "--min-visibility", "5"))
-    assert result.exit_code == 2 and "--min-visibility" in result.output
+    assert result.exit_code == 2 and result.output.strip() == "Error: --min-visibility 5: choose from 1, 2, 3, 4"
     assert not (tmp_path / "out").exists()
 
 

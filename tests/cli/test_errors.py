@@ -8,6 +8,8 @@ import pytest
 from click.testing import CliRunner
 
 from cli import build, compare, eval as evaluate, import_, predict, show, stats, summary, synth, train
+from cli.errors import user_error
+from stitcher.errors import ConfigError, DataError
 from tests.support import write_toy_shards
 
 TOY = "{toy}"  # placeholders filled per test: a shard folder, and a fresh output path under tmp_path
@@ -38,7 +40,11 @@ CASES = {
     "synth unknown command": (synth.main, "carla", "--out", NEW, "carla"),
     "build part": (build.main, "nuscenes", "--root", TOY, "--out", NEW, "--part", "2/2", "--part"),
     "build quality": (build.main, "deepaccident", "--root", TOY, "--out", NEW, "--quality", "0", "--quality"),
-    "build root": (build.main, "deepaccident", "--root", NEW, "--out", NEW, "--root"),
+    "build radius": (build.main, "deepaccident", "--root", TOY, "--out", NEW, "--geometry", "calibrated",
+                     "--sphere-radius", "0", "--sphere-radius"),
+    "build classes": (build.main, "nuscenes", "--root", TOY, "--out", NEW, "--min-visibility", "2",
+                      "--min-visibility"),
+    "synth scenarios": (synth.main, "deepaccident", "--out", NEW, "--train", "0", "--val", "0", "--train/--val/--test"),
     "import range": (import_.main, "dataset", "--root", TOY, "--out", NEW, "--workers", "0", "--workers"),
     "compare split": (compare.main, TOY, TOY, "--split", "nope", "--json", NEW, "--split"),
     "summary choice": (summary.main, "onebev-huge", "onebev-huge"),
@@ -65,3 +71,20 @@ def test_help_and_a_bare_group_still_show_the_usage():
     assert CliRunner().invoke(train.main, ["--help"]).exit_code == 0
     bare = CliRunner().invoke(build.main, [])
     assert "Usage:" in bare.output and "nuscenes" in bare.output
+
+
+def test_a_missing_input_folder_is_a_bad_input_naming_it_with_exit_1(tmp_path):
+    missing = tmp_path / "missing"
+    result = CliRunner().invoke(build.main, ["deepaccident", "--root", str(missing), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 1 and result.output.strip() == f"Error: {missing}: not a directory"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_refused_field_is_shown_under_its_flag():
+    refused = user_error(ConfigError("sphere_radius", 0, "must be positive"))
+    assert refused.exit_code == 2 and refused.format_message() == "--sphere-radius 0: must be positive"
+    renamed = user_error(ConfigError("class_set", "objects", "choose from map"), {"class_set": "--classes"})
+    assert renamed.exit_code == 2 and renamed.format_message() == "--classes objects: choose from map"
+    bad_input = user_error(DataError("/data/root: not a directory"))
+    assert bad_input.exit_code == 1 and bad_input.format_message() == "/data/root: not a directory"
+    assert str(ConfigError("sphere_radius", 0, "why")) == "sphere_radius 0: why"

@@ -193,7 +193,7 @@ def test_the_release_is_detected_or_must_be_named(release, tmp_path):
     dataset, root, _ = release
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert_fails_naming(run(empty, tmp_path / "out"), "--dataset")
+    assert_fails_naming(run(empty, tmp_path / "out"), f"{empty}: no *_infos_<split>_mmengine.pkl; name its dataset")
     other = next(name for name in LAYOUTS if name != dataset)
     assert_fails_naming(run(root, tmp_path / "other", "--dataset", other), LAYOUTS[other].info_name("train"))
 
@@ -231,7 +231,7 @@ def test_an_import_that_clearly_does_not_fit_stops_before_writing(release, tmp_p
         out = fs / "out"
         result = run(root, out)
         assert_fails_naming(result, f"{out}: needs about ", out)
-        assert "for 5 frames" in result.output and "--no-space-check" in result.output
+        assert "for 5 frames" in result.output and "free space or pass --no-space-check" in result.output
         assert list(fs.iterdir()) == []
 
 

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from onebev_model import OneBEV
+from onebev_model.checkpointing import Checkpoint
 from onebev_model.data import ShardDataset
 from onebev_model.inference import evaluate_split, load_trained, predict_image_file, predict_stored_frame
 from onebev_model.training_config import resolve
@@ -26,15 +27,14 @@ def toy(tmp_path_factory) -> Path:
 
 
 def write_checkpoint(path: Path, classes: list[str], *, prior: bool = True) -> Path:
-    """A checkpoint in the layout training writes (without the label prior, as an imported one), of an
-    untrained `tiny` network at 32x512."""
+    """A checkpoint of an untrained `tiny` network at 32x512 with what inference reads (without the label prior,
+    as an imported one)."""
     cfg = resolve("tiny", {"input_size": "32x512"}).for_classes(len(classes))
     torch.manual_seed(0)
     model = OneBEV(cfg.model)
-    saved = {"model": model.state_dict(), "train_config": cfg.to_dict(), "classes": classes, "dataset": "nuscenes-360"}
-    if prior:
-        saved["label_prior"] = torch.rand(len(classes), *cfg.model.logits_size)
-    torch.save(saved, path)
+    label_prior = torch.rand(len(classes), *cfg.model.logits_size) if prior else None
+    Checkpoint(model=model.state_dict(), train_config=cfg, classes=classes, dataset="nuscenes-360",
+               label_prior=label_prior).save(path)
     return path
 
 

@@ -14,15 +14,18 @@ import pytest
 import torch
 
 from onebev_model import build_model
-from onebev_model.checkpointing import load_checkpoint, rebuild_model
+from onebev_model.authors_checkpoint import read_authors_checkpoint, write_checkpoint
+from onebev_model.checkpointing import Checkpoint
 from onebev_model.metrics import BevIoU
-from onebev_model.training import train
+from onebev_model.training import saved_config, train
 from onebev_model.training_config import resolve
 from stitcher.build import BuildOptions, prepare_build, run_build
+from stitcher.classes import NUSCENES_CLASSES
+from stitcher.errors import OneBevError
 from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.sources.nuscenes_objects import ObjectLabels
 from stitcher.synth import make_nuscenes
-from tests.support import shrunk_copy
+from tests.support import authors_state, save_authors_checkpoint, shrunk_copy, tiny_network, write_toy_shards
 
 BATCH_SHAPE = (2, 3, 64, 1024)
 
@@ -129,6 +132,23 @@ def test_tensorboard_that_cannot_open_is_a_one_line_warning(tmp_path, monkeypatc
         "TensorBoard logging is off: TypeError: Descriptors cannot be created directly."]
 
 
+def test_an_imported_checkpoint_is_not_resumed(tmp_path):
+    """Imported weights come without optimiser, schedule or counters: ``--resume`` has nothing to continue."""
+    source = save_authors_checkpoint(tmp_path / "authors.pth", authors_state(tiny_network()))
+    last = tmp_path / "run" / "last.pt"
+    write_checkpoint(read_authors_checkpoint(source), last, training_preset="tiny", dataset="nuscenes-360",
+                     classes=NUSCENES_CLASSES)
+    toy = write_toy_shards(tmp_path / "toy", {"train": 2})
+    refusal = (f"--resume: {last} holds no optimiser state to continue from (an imported checkpoint has none); "
+               "start a new run in another folder")
+    with pytest.raises(OneBevError) as from_the_cli:  # onebev-train --resume reads the run's config first
+        saved_config(last.parent)
+    with pytest.raises(OneBevError) as from_train:
+        train(toy, last.parent, Checkpoint.load(last).train_config, device="cpu", resume=True)
+    assert str(from_the_cli.value) == str(from_train.value) == refusal
+    assert sorted(p.name for p in last.parent.iterdir()) == ["last.pt"]
+
+
 OVERFIT_INPUT = (48, 768)
 AREA_CLASSES = ("drivable_area", "ped_crossing", "walkway", "carpark_area")
 OVERFIT_RUN = {
@@ -179,14 +199,14 @@ def test_overfit_two_frames_maps_what_they_show(two_frames, tmp_path):
     note of issue 25); dividers, stop lines and walkers are thinner than the tiny grid's 2 m cells."""
     torch.manual_seed(0)
     train(two_frames, tmp_path / "run", resolve("tiny", OVERFIT_RUN), device="cpu")
-    saved = load_checkpoint(tmp_path / "run" / "last.pt")
-    classes = list(saved["classes"])
+    saved = Checkpoint.load(tmp_path / "run" / "last.pt")
+    classes = list(saved.classes)
     images, truth = oracle_views(two_frames, "val")
     model, prior = BevIoU(len(classes)), BevIoU(len(classes))
-    network = rebuild_model(saved).eval()
+    network = saved.network()
     with torch.no_grad():
         model.update(torch.sigmoid(network(images)), truth)
-    prior.update(saved["label_prior"].expand_as(truth), truth)
+    prior.update(saved.label_prior.expand_as(truth), truth)
     scores, baseline = model.summary(classes), prior.summary(classes)
     present = [c for c in AREA_CLASSES if truth[:, classes.index(c)].any()]
     assert len(present) >= 3, present

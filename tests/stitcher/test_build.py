@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, strategies as st
 
 from stitcher.build import BuildOptions, Part, plan_shards, prepare_build, run_build
-from stitcher.errors import OneBevError
+from stitcher.errors import ConfigError
 from stitcher.formats.inputs import read_bytes
 from stitcher.formats.shards import ShardReader, read_manifest
 from stitcher.sources.base import NUSCENES_BEV, DataSource, FrameRef
@@ -66,24 +66,25 @@ def test_parts_partition_the_plan(count: int, ordinals: list[int]) -> None:
 
 
 @pytest.mark.parametrize("text", ["2/2", "-1/3", "a/b", "1", "1/0", "1/2/3"])
-def test_bad_part_names_the_option(text: str) -> None:
-    with pytest.raises(OneBevError, match=f"--part {text}"):
+def test_bad_part_names_the_field(text: str) -> None:
+    with pytest.raises(ConfigError, match=f"^part {text}: ") as error:
         Part.parse(text)
+    assert (error.value.field, error.value.value) == ("part", text)
 
 
 def test_part_parses() -> None:
     assert Part.parse("3/8") == Part(3, 8)
 
 
-@pytest.mark.parametrize("field, value, option", [
-    ("codec", "webp", "--codec"), ("quality", 0, "--quality"),
-    ("shard_size", 0, "--shard-size"), ("limit", 0, "--limit"), ("workers", 0, "--workers"),
+@pytest.mark.parametrize("field, value", [
+    ("codec", "webp"), ("quality", 0), ("shard_size", 0), ("limit", 0), ("workers", 0),
 ])
 
 
-def test_bad_options_name_the_option(field: str, value, option: str) -> None:
-    with pytest.raises(OneBevError, match=f"^{option} {value}:"):
+def test_bad_options_name_the_field(field: str, value) -> None:
+    with pytest.raises(ConfigError, match=f"^{field} {value}: ") as error:
         BuildOptions(**{field: value})
+    assert (error.value.field, error.value.value) == (field, value)
 
 
 def test_content_excludes_how_the_build_runs() -> None:

@@ -1,4 +1,4 @@
-"""Object channels of nuScenes-360 (``--classes map+objects``) against an independent rasterisation.
+"""Object channels of nuScenes-360 (the ``map+objects`` class set) against an independent rasterisation.
 
 The reference here never uses the module's own geometry: the devkit's ``Box`` is moved into the lidar
 frame and rasterised by Lift-Splat-Shoot's rule as LSS writes it (``tests.support.independent_mask``):
@@ -14,9 +14,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from pyquaternion import Quaternion
 
-from stitcher.classes import NUSCENES_OBJECT_CLASSES
-from stitcher.errors import DataError
-from stitcher.sources.nuscenes_objects import ObjectLabels, frame_boxes, object_class, rasterize_boxes
+from stitcher.classes import CLASS_SETS, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
+from stitcher.errors import ConfigError, DataError
+from stitcher.sources.nuscenes_objects import ObjectLabels, frame_boxes, object_class, object_labels, rasterize_boxes
 from tests.support import LIDAR_XYZ, LIDAR_YAW_DEG, independent_mask, lidar_pose
 
 
@@ -108,10 +108,25 @@ def test_min_visibility_drops_less_visible_boxes() -> None:
     assert len(frame_boxes(records, ObjectLabels(2))) == 2
     assert len(frame_boxes(records, ObjectLabels(4))) == 0
     assert_matches_independent(records, pose, min_visibility=2)
-    with pytest.raises(DataError, match="--min-visibility 5"):
+    with pytest.raises(ConfigError, match="^min_visibility 5: choose from 1, 2, 3, 4$"):
         ObjectLabels(5)
     with pytest.raises(DataError, match="visibility_token"):
         frame_boxes([{**records[0], "visibility_token": ""}], ObjectLabels())
+
+
+def test_the_class_set_decides_the_object_options_once() -> None:
+    assert CLASS_SETS["map"].classes == NUSCENES_CLASSES and not CLASS_SETS["map"].objects
+    assert CLASS_SETS["map+objects"].classes == NUSCENES_CLASSES + NUSCENES_OBJECT_CLASSES
+    assert object_labels("map") is None
+    assert object_labels("map+objects") == ObjectLabels() and ObjectLabels().min_visibility == 1
+    assert object_labels("map+objects", 3) == ObjectLabels(3)
+    with pytest.raises(ConfigError, match=r"^min_visibility 2: needs a class set with objects \(map\+objects\)$"):
+        object_labels("map", 2)
+    with pytest.raises(ConfigError, match="^min_visibility 0: "):
+        object_labels("map+objects", 0)
+    with pytest.raises(ConfigError, match=r"^class_set objects: choose from map, map\+objects$") as error:
+        object_labels("objects")
+    assert error.value.field == "class_set"
 
 
 @settings(max_examples=30, deadline=None)

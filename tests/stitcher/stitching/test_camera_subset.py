@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stitcher.classes import DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS
-from stitcher.errors import DataError, OneBevError
+from stitcher.errors import ConfigError, DataError
 from stitcher.stitching import lut
 from stitcher.stitching.camera_subset import CameraSubset
 from stitcher.stitching.geometry import CalibratedGeometry, PaperGeometry
@@ -28,7 +28,7 @@ def test_parse_keeps_the_named_cameras_in_rig_order() -> None:
 
 
 def test_an_unknown_camera_is_one_line_listing_the_valid_ones() -> None:
-    with pytest.raises(OneBevError, match="--cameras Camera_Front: unknown camera") as error:
+    with pytest.raises(ConfigError, match="^cameras Camera_Front: unknown camera") as error:
         CameraSubset.parse("CAM_FRONT,Camera_Front", NUSCENES_CAMERAS)
     assert ", ".join(NUSCENES_CAMERAS) in str(error.value) and "\n" not in str(error.value)
 

@@ -13,7 +13,7 @@ from hypothesis import given, strategies as st
 
 from stitcher.build import BuildOptions
 from stitcher.classes import NUSCENES_CAMERAS
-from stitcher.errors import CalibrationError, OneBevError
+from stitcher.errors import CalibrationError, ConfigError
 from stitcher.formats.codec import decode_image
 from stitcher.sources.deepaccident import DeepAccidentSource
 from stitcher.stitching import lut
@@ -43,22 +43,22 @@ def test_sphere_radius_text_is_parsed(text: str, metres: float) -> None:
 
 
 @pytest.mark.parametrize("text", ["0", "-5", "nan", "-inf", "fifty", "", "50m"])
-def test_bad_sphere_radius_is_one_line_naming_the_option(text: str) -> None:
-    with pytest.raises(OneBevError, match=r"^--sphere-radius ") as error:
+def test_bad_sphere_radius_is_one_line_naming_the_field(text: str) -> None:
+    with pytest.raises(ConfigError, match=r"^sphere_radius ") as error:
         resolve("calibrated", text)
-    assert "\n" not in str(error.value)
+    assert "\n" not in str(error.value) and error.value.field == "sphere_radius"
 
 
 @pytest.mark.parametrize("value", [0.0, -1.0, math.nan, "20", True])
 def test_library_callers_get_the_same_check(value) -> None:
-    with pytest.raises(OneBevError, match=r"^--sphere-radius "):
+    with pytest.raises(ConfigError, match=r"^sphere_radius "):
         CalibratedGeometry(value)
 
 
 def test_paper_refuses_a_radius_and_unknown_names_are_refused() -> None:
-    with pytest.raises(OneBevError, match=r"^--sphere-radius 20: only --geometry calibrated"):
+    with pytest.raises(ConfigError, match=r"^sphere_radius 20: only the calibrated geometry has a sphere radius$"):
         resolve("paper", "20")
-    with pytest.raises(OneBevError, match=r"^--geometry fisheye: choose from paper, calibrated"):
+    with pytest.raises(ConfigError, match=r"^geometry fisheye: choose from paper, calibrated$"):
         resolve("fisheye")
 
 

@@ -1,4 +1,5 @@
-"""onebev-synth deepaccident: documented layout, keys, shapes and dtypes; calib agrees with images and BEV."""
+"""stitcher.synth.deepaccident (what ``onebev-synth deepaccident`` writes): documented layout, keys, shapes and
+dtypes; calib agrees with images and BEV."""
 
 from __future__ import annotations
 
@@ -11,10 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from click.testing import CliRunner
 from shapely.geometry import Point
 
-from cli.synth import main as synth_cli
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CAMERAS
 from stitcher.reports.palette import palette
 from stitcher.synth import make_deepaccident, make_world
@@ -177,15 +176,3 @@ def test_same_seed_gives_byte_identical_files(tmp_path):
     digests = [{str(p.relative_to(tmp_path / n)): hashlib.sha256(p.read_bytes()).hexdigest()
                 for p in sorted((tmp_path / n).rglob("*")) if p.is_file()} for n in "ab"]
     assert digests[0] == digests[1] and len(digests[0]) > 10
-
-
-def test_cli_writes_a_tree_and_rejects_bad_options(tmp_path):
-    out = tmp_path / "da"
-    result = CliRunner().invoke(synth_cli, ["deepaccident", "--out", str(out), "--train", "1", "--val", "0",
-                                            "--test", "1", "--frames-per-scenario", "1", "--image-size", "64x36",
-                                            "--bev-size", "100", "--preview", str(tmp_path / "sheet.png")])
-    assert result.exit_code == 0, result.output
-    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "sheet.png")), deepaccident_contact_sheet(out)[0])
-    assert len((out / "test.txt").read_text().splitlines()) == 1 and (out / "val.txt").read_text() == ""
-    bad = CliRunner().invoke(synth_cli, ["deepaccident", "--out", str(out), "--bev-size", "3"])
-    assert bad.exit_code != 0 and "--bev-size" in bad.output

@@ -1,5 +1,5 @@
-"""onebev-synth nuscenes: the real devkit reads it, masks sit where each scene's district put them, images match
-the map."""
+"""stitcher.synth.nuscenes (what ``onebev-synth nuscenes`` writes): the real devkit reads it, masks sit where
+each scene's district put them, images match the map."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ import cv2
 import numpy as np
 import pytest
 import shapely
-from click.testing import CliRunner
 from hypothesis import given, settings, strategies as st
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.nuscenes import NuScenes
@@ -23,7 +22,6 @@ from shapely import affinity
 from shapely.geometry import LineString, MultiLineString, Point, Polygon, box
 from shapely.ops import unary_union
 
-from cli.synth import main as synth_cli
 from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.reports.palette import palette
@@ -407,35 +405,3 @@ def test_scene_names_are_the_devkits_without_importing_it():
     probe = "import sys; from stitcher.synth.nuscenes import scene_names; scene_names('v1.0-trainval'); " \
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'nuscenes'))"
     assert subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout == "[]\n"
-
-
-def test_cli_writes_the_tree_and_the_ideal_panorama(tmp_path):
-    out, pano = tmp_path / "root", tmp_path / "pano"
-    result = CliRunner().invoke(synth_cli, ["nuscenes", "--out", str(out), "--scenes", "1", "--frames-per-scene", "1",
-                                            "--image-size", "64x36", "--gt-pano", str(pano),
-                                            "--preview", str(tmp_path / "sheet.png")])
-    assert result.exit_code == 0, result.output
-    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "sheet.png")), nuscenes_contact_sheet(out, "v1.0-mini")[0])
-    tables = sorted(p.stem for p in (out / "v1.0-mini").glob("*.json"))
-    assert len(tables) == 13
-    (sample,) = NuScenes("v1.0-mini", str(out), verbose=False).sample
-    image = cv2.imread(str(pano / f"{sample['token']}.png"))
-    assert image.shape == (600, 9600, 3)
-    # The upper rows are sky (bluish); the lowest rows straight ahead (the middle columns) see the lane.
-    assert image[:20, :, 0].mean() > image[:20, :, 2].mean() + 20
-    ahead = np.median(image[-5:, 4600:5000].reshape(-1, 3), axis=0)
-    assert np.abs(ahead - GROUND_COLOURS[ASPHALT]).max() < 25
-
-
-@pytest.mark.parametrize("args, needle", [
-    (["--image-size", "0x5"], "--image-size"),
-    (["--image-size", "big"], "--image-size"),
-    (["--scenes", "11"], "--scenes 11"),
-    (["--preview", "sheet.jpg"], "--preview"),
-])
-
-
-def test_cli_rejects_bad_options_with_a_clear_message(tmp_path, args, needle):
-    result = CliRunner().invoke(synth_cli, ["nuscenes", "--out", str(tmp_path / "x"), *args])
-    assert result.exit_code != 0
-    assert needle in result.output
