@@ -1,14 +1,13 @@
 """How every command reports a refused input: one ``Error:`` line, never a traceback or a usage block.
 
-A refused flag value exits with status 2: click's own checks, a library :class:`ConfigError` (shown under the
-flag its field came from: ``--flag VALUE: why``) and library messages of that form. Anything else, a bad input
-file or folder included (``--flag: PATH ...`` or ``PATH: why``), exits with status 1. Commands check their flags
-before writing anything.
+A refused flag value exits with status 2: click's own checks, the commands' own (:class:`BadFlag`) and a library
+:class:`ConfigError`, shown under the flag its field came from (``--flag VALUE: why``). Any other library error, a
+bad input file or folder included (``PATH: why``), exits with status 1. Commands check their flags before writing
+anything.
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -24,9 +23,6 @@ class BadFlag(click.ClickException):
     exit_code = 2
 
 
-_REFUSED_VALUE = re.compile(r"--[a-z0-9-]+ [^:]")  # "--flag VALUE: why"
-
-
 def flag_of(field: str, flags: Mapping[str, str] | None = None) -> str:
     """The flag a configuration field is set by: ``flags[field]``, else ``--`` + the field with dashes."""
     return (flags or {}).get(field) or "--" + field.replace("_", "-")
@@ -38,9 +34,9 @@ def user_error(error: OneBevError, flags: Mapping[str, str] | None = None) -> cl
     ``flags`` names the flag of each :class:`ConfigError` field whose flag is not the field's own name.
     """
     if isinstance(error, ConfigError):
-        return BadFlag(f"{flag_of(error.field, flags)} {error.value}: {error.reason}")
-    text = str(error)
-    return BadFlag(text) if _REFUSED_VALUE.match(text) else click.ClickException(text)
+        value = "" if error.value is None else f" {error.value}"
+        return BadFlag(f"{flag_of(error.field, flags)}{value}: {error.reason}")
+    return click.ClickException(str(error))
 
 
 def _one_line(error: click.UsageError) -> click.ClickException:

@@ -54,8 +54,8 @@ def dataset(root: Path, out: Path, dataset: str | None, splits: str | None, work
 @click.option("--out", "target", required=True, type=click.Path(path_type=Path, dir_okay=False),
               help="Checkpoint to write (DST.pt), for onebev-eval / onebev-predict --checkpoint.")
 @click.option("--preset", metavar="MODEL_PRESET", default=None,
-              help="Model preset of the weights, one the authors released [default: the one whose class count "
-                   "the head outputs].")
+              help="Model preset of the weights: onebev-nuscenes or onebev-deepaccident, the authors' two released "
+                   "networks [default: the one whose class count the head outputs].")
 def checkpoint(source: Path, target: Path, preset: str | None) -> None:
     """An authors' trained checkpoint (SOURCE.pth, mmengine) -> our checkpoint, every tensor mapped and checked.
 

@@ -8,7 +8,7 @@ import click
 import cv2
 import numpy as np
 
-from cli.errors import OneLineCommand, check_split, user_error
+from cli.errors import BadFlag, OneLineCommand, check_split, user_error
 from cli.version import version_option
 from onebev_model.inference import load_trained, predict_image, predict_image_file, predict_stored_frame
 from onebev_model.training import pick_device
@@ -53,9 +53,9 @@ def main(checkpoint: Path, pano: Path | None, equirect: Path | None, yaw_deg: fl
     """Predict the BEV semantic map of one panorama with CHECKPOINT and draw it."""
     try:
         if sum(given is not None for given in (pano, equirect, data)) != 1:
-            raise OneBevError("give exactly one of --pano FILE, --equirect FILE or --data OUT --index I")
+            raise BadFlag("give exactly one of --pano FILE, --equirect FILE or --data OUT --index I")
         if data is not None and index is None:
-            raise OneBevError("give --pano FILE, or --data OUT with --index I (and --split S)")
+            raise BadFlag("--data: give --index I (and --split S) with it")
         if data is not None:
             check_split(data, split)
         trained = load_trained(checkpoint, pick_device(device))

@@ -15,7 +15,7 @@ from onebev_model.training_config import PRESETS, TrainConfig, apply_overrides, 
 from stitcher.errors import OneBevError
 from stitcher.reports.preview import learning_chart
 
-_FLAGS = {"preset": "--config"}
+_FLAGS = {"preset": "--config", "pretrained": "--pretrained FILE or --from-scratch"}
 """The configuration fields whose flag is not the field's name with dashes."""
 
 

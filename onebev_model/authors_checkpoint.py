@@ -34,7 +34,7 @@ from onebev_model.checkpointing import Checkpoint
 from onebev_model.model_config import preset_config
 from onebev_model.safe_torch_load import ForbiddenGlobal, restricted_torch_load
 from onebev_model.training_config import resolve
-from stitcher.errors import OneBevError
+from stitcher.errors import ConfigError, OneBevError
 from stitcher.formats.shards import file_sha256
 
 # Packages whose objects an mmengine checkpoint keeps beside the weights; none of them runs here.
@@ -68,10 +68,10 @@ _CLASSIFIER_WEIGHT = re.compile(r"head\.layer\.(\d+)\.weight")
 
 
 def released_network(model_preset: str) -> ReleasedNetwork:
-    """The released network of ``model_preset`` (the ``--preset`` choice); any other preset is refused."""
+    """The released network of ``model_preset``; any other preset is refused."""
     if model_preset not in RELEASED_NETWORKS:
-        raise AuthorsCheckpointError(f"--preset {model_preset}: the authors released no such network; choose "
-                                     f"{', '.join(RELEASED_NETWORKS)}")
+        raise ConfigError("preset", model_preset, f"the authors released no such network; choose "
+                                                  f"{', '.join(RELEASED_NETWORKS)}")
     return RELEASED_NETWORKS[model_preset]
 
 
@@ -87,7 +87,7 @@ def infer_preset(state_dict: Mapping[str, torch.Tensor], source: str | PathLike[
     by_classes = {preset_config(name).num_classes: name for name in RELEASED_NETWORKS}
     if outputs not in by_classes:
         raise AuthorsCheckpointError(f"{source}: cannot tell the preset from the head (its last layer has {outputs} "
-                                     f"outputs); give --preset ({', '.join(RELEASED_NETWORKS)})")
+                                     f"outputs); name the preset ({', '.join(RELEASED_NETWORKS)})")
     return by_classes[outputs]
 
 

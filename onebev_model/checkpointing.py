@@ -94,16 +94,15 @@ class Checkpoint:
         _save_atomic(self.to_dict(), Path(path))
 
     @classmethod
-    def load(cls, path: str | Path, option: str = "--checkpoint") -> Checkpoint:
+    def load(cls, path: str | Path) -> Checkpoint:
         """Read a checkpoint on the CPU without running any code from it (torch's weights-only loader).
 
         Raises:
-            OneBevError: no file at ``path``, naming ``option``.
-            DataError: naming the file: not a torch file, a key missing, or a config that does not read.
+            DataError: naming the file: none there, not a torch file, a key missing, or a config that does not read.
         """
         path = Path(path)
         if not path.is_file():
-            raise OneBevError(f"{option}: no checkpoint at {path}")
+            raise DataError(f"{path}: no checkpoint there")
         try:
             saved = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as error:  # torch raises many kinds for a damaged or foreign file

@@ -21,7 +21,7 @@ from onebev_model.metrics import format_table
 from onebev_model.model import OneBEV
 from onebev_model.training import Reporter, autocast_context, evaluate
 from onebev_model.training_config import TrainConfig
-from stitcher.errors import DataError, OneBevError
+from stitcher.errors import ConfigError, DataError, OneBevError
 from stitcher.formats.atomic import write_text_atomic
 from stitcher.formats.codec import decode_image
 from stitcher.formats.shards import read_manifest
@@ -45,7 +45,7 @@ class TrainedModel:
         """A split of a shard folder read at the network's input size; its classes must be the trained ones."""
         dataset = ShardDataset.from_manifest(data_dir, split, self.config.model.input_size)
         if list(dataset.classes) != list(self.classes):
-            raise OneBevError(f"--data: {data_dir} has classes {list(dataset.classes)} but {self.path} was trained "
+            raise OneBevError(f"{data_dir}: has classes {list(dataset.classes)} but {self.path} was trained "
                               f"on {list(self.classes)}")
         return dataset
 
@@ -96,11 +96,11 @@ def predict_stored_frame(trained: TrainedModel, data_dir: str | Path, split: str
     """The prediction for frame ``index`` of ``split`` in a shard folder, with its ground truth."""
     dataset = trained.open_split(data_dir, split)
     if not 0 <= index < len(dataset):
-        raise OneBevError(f"--index {index}: outside 0..{len(dataset) - 1} of split {split!r} in {data_dir}")
+        raise ConfigError("index", index, f"outside 0..{len(dataset) - 1} of split {split!r} in {data_dir}")
     image, truth = dataset.frame(index)
     probabilities = predict_probabilities(trained, image)
     if truth.shape != probabilities.shape:
-        raise DataError(f"--data: labels of shape {truth.shape} do not match the predicted {probabilities.shape}")
+        raise DataError(f"{data_dir}: labels of shape {truth.shape} do not match the predicted {probabilities.shape}")
     return FramePrediction(image, probabilities, truth, f"{split} frame {index}",
                            read_manifest(data_dir)["bev"]["range_m"])
 
@@ -147,7 +147,7 @@ def evaluate_split(trained: TrainedModel, data_dir: str | Path, split: str, *, b
     """Score the checkpoint on a split; batch size and workers default to the run's evaluation settings."""
     cfg = trained.config
     if baseline and trained.label_prior is None:
-        raise OneBevError(f"--baseline: {trained.path} holds no label prior (it comes from a training run, "
+        raise ConfigError("baseline", None, f"{trained.path} holds no label prior (it comes from a training run, "
                           "an imported checkpoint has none)")
     dataset = trained.open_split(data_dir, split)
     scores, prior = evaluate(trained.model, dataset, batch_size=batch_size or cfg.eval_batch_size,

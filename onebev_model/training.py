@@ -38,7 +38,7 @@ from onebev_model.checkpointing import Checkpoint, capture_rng, copy_atomic, res
 from onebev_model.data import ShardDataset, shard_loader, worker_error_message
 from onebev_model.metrics import SplitScores, ring_masks
 from onebev_model.training_config import TrainConfig
-from stitcher.errors import DataError, OneBevError
+from stitcher.errors import ConfigError, DataError, OneBevError
 from stitcher.formats.atomic import append_text, make_folder, write_text_atomic
 from stitcher.formats.shards import read_manifest
 
@@ -98,9 +98,9 @@ class Runtime:
 def pick_device(choice: str, local_rank: int = 0) -> torch.device:
     """``auto`` (CUDA when available), ``cpu`` or ``cuda``; asking for a missing GPU is an error."""
     if choice not in ("auto", "cpu", "cuda"):
-        raise OneBevError(f"--device: expected auto, cpu or cuda, got {choice!r}")
+        raise ConfigError("device", choice, "expected auto, cpu or cuda")
     if choice == "cuda" and not torch.cuda.is_available():
-        raise OneBevError("--device cuda: no CUDA device is visible to PyTorch")
+        raise ConfigError("device", choice, "no CUDA device is visible to PyTorch")
     use_cuda = choice == "cuda" or (choice == "auto" and torch.cuda.is_available())
     return torch.device("cuda", local_rank) if use_cuda else torch.device("cpu")
 
@@ -281,11 +281,11 @@ def open_tensorboard(run_dir: Path) -> TensorBoardLog | None:
 
 
 def _resumable_checkpoint(path: Path) -> Checkpoint:
-    """The checkpoint ``--resume`` continues from; one without training state (an imported one) is refused."""
-    checkpoint = Checkpoint.load(path, "--resume")
+    """The checkpoint a resumed run continues from; one without training state (an imported one) is refused."""
+    checkpoint = Checkpoint.load(path)
     if not checkpoint.resumable:
-        raise OneBevError(f"--resume: {path} holds no optimiser state to continue from (an imported checkpoint has "
-                          "none); start a new run in another folder")
+        raise OneBevError(f"{path}: holds no optimiser state to continue from (an imported checkpoint has none); "
+                          "start a new run in another folder")
     return checkpoint
 
 
@@ -309,8 +309,8 @@ def train(
     ``run_dir/last.pt``; ``pretrained`` loads the VMamba-T ImageNet weights into a fresh backbone, and a
     fresh run of a configuration with ``pretrained_backbone`` refuses to start without it."""
     if cfg.pretrained_backbone and pretrained is None and not resume:
-        raise OneBevError("--pretrained FILE or --from-scratch needed: this preset starts from the ImageNet VMamba-T "
-                          "backbone (vssmtiny_dp01_ckpt_epoch_292.pth) as the paper's runs did, never a random one")
+        raise ConfigError("pretrained", None, "needed: this preset starts from the ImageNet VMamba-T backbone "
+                          "(vssmtiny_dp01_ckpt_epoch_292.pth) as the paper's runs did, never a random one")
     runtime = start_runtime(device)
     try:
         return _train(Path(data_dir), Path(run_dir), cfg, runtime, resume, pretrained, reporter)
@@ -391,7 +391,7 @@ def _train(data_dir: Path, run_dir: Path, cfg: TrainConfig, runtime: Runtime, re
     else:
         progress = _restore(parts, checkpoint, runtime)
         reporter.info(f"resuming {run_dir / LAST} after epoch {progress.epoch} (step {progress.step})"
-                      + (f"; --pretrained {pretrained} is not loaded over its weights" if pretrained else ""))
+                      + (f"; the backbone {pretrained} is not loaded over its weights" if pretrained else ""))
     run = _Run(cfg=cfg, runtime=runtime, data=data, parts=parts, network=_distributed(parts.model, runtime),
                autocast=autocast_context(cfg, runtime.device), progress=progress, folder=run_dir, reporter=reporter)
     if runtime.is_master:

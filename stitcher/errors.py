@@ -27,11 +27,12 @@ class CalibrationError(OneBevError, ValueError):
 class ConfigError(OneBevError, ValueError):
     """A refused configuration value, named by its field (``sphere_radius``), never by a command-line flag.
 
-    The CLI shows it as the flag the value came from (``--sphere-radius 0: ...``, see ``cli.errors``).
+    The CLI shows it as the flag the value came from (``--sphere-radius 0: ...``, see ``cli.errors``). A value of
+    None is a missing one (``pretrained: needed ...``).
     """
 
     def __init__(self, field: str, value: object, reason: str):
-        super().__init__(f"{field} {value}: {reason}")
+        super().__init__(f"{field}: {reason}" if value is None else f"{field} {value}: {reason}")
         self.field = field
         self.value = value
         self.reason = reason

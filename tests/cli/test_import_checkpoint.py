@@ -17,7 +17,7 @@ from cli.import_ import main
 from cli.predict import main as predict_main
 from cli.train import main as train_main
 from onebev_model import build_model
-from onebev_model.authors_checkpoint import read_authors_checkpoint, write_checkpoint
+from onebev_model.authors_checkpoint import RELEASED_NETWORKS, read_authors_checkpoint, write_checkpoint
 from onebev_model.checkpointing import Checkpoint
 from stitcher.classes import NUSCENES_CLASSES
 from tests.support import authors_name, authors_state, save_authors_checkpoint, tiny_network, write_toy_shards
@@ -81,7 +81,7 @@ def test_an_imported_checkpoint_cannot_be_resumed(imported, tmp_path):
     result = CliRunner().invoke(train_main, ["--data", str(data), "--out", str(imported.parent), "--resume",
                                              "--device", "cpu"])
     assert result.exit_code == 1, result.output
-    assert result.output.strip() == (f"Error: --resume: {imported} holds no optimiser state to continue from (an "
+    assert result.output.strip() == (f"Error: {imported}: holds no optimiser state to continue from (an "
                                      "imported checkpoint has none); start a new run in another folder")
     assert imported.read_bytes() == before
 
@@ -138,7 +138,7 @@ def test_bad_checkpoints_fail_in_one_line_naming_the_file(tiny, tmp_path):
     unknown = CliRunner().invoke(main, ["checkpoint", str(three_classes), "--out", str(target)])
     assert unknown.exit_code == 1 and not target.exists()
     assert unknown.output.strip() == (f"Error: {three_classes}: cannot tell the preset from the head (its last layer "
-                                      "has 3 outputs); give --preset (onebev-nuscenes, onebev-deepaccident)")
+                                      "has 3 outputs); name the preset (onebev-nuscenes, onebev-deepaccident)")
 
 
 def test_a_preset_the_authors_did_not_release_is_a_bad_flag(tmp_path):
@@ -148,3 +148,8 @@ def test_a_preset_the_authors_did_not_release_is_a_bad_flag(tmp_path):
     assert result.exit_code == 2 and list(tmp_path.iterdir()) == []
     assert result.output.strip() == ("Error: --preset onebev-tiny: the authors released no such network; choose "
                                      "onebev-nuscenes, onebev-deepaccident")
+
+
+def test_the_help_names_every_released_network():
+    help_text = CliRunner().invoke(main, ["checkpoint", "--help"], terminal_width=1000).output
+    assert all(name in help_text for name in RELEASED_NETWORKS)

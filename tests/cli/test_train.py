@@ -149,10 +149,10 @@ def test_train_command_errors_are_one_line(toy, tmp_path):
     unknown = runner.invoke(train_main, ["--data", str(toy), "--config", "big", "--out", str(tmp_path)])
     assert unknown.exit_code != 0 and "choose one of nuscenes-360, deepaccident-360, tiny" in unknown.output
     nothing = runner.invoke(train_main, ["--data", str(toy), "--out", str(tmp_path / "none"), "--resume"])
-    assert nothing.exit_code != 0 and "--resume" in nothing.output and "last.pt" in nothing.output
+    assert nothing.exit_code == 1 and f"{tmp_path / 'none' / 'last.pt'}: no checkpoint there" in nothing.output
     (tmp_path / "config.json").write_text(json.dumps({"train": resolve("tiny").to_dict()}))
     no_checkpoint = runner.invoke(train_main, ["--data", str(toy), "--out", str(tmp_path), "--resume"])
-    assert no_checkpoint.exit_code != 0 and "no checkpoint at" in no_checkpoint.output
+    assert no_checkpoint.exit_code != 0 and "last.pt: no checkpoint there" in no_checkpoint.output
     bad_data = runner.invoke(train_main, ["--data", str(tmp_path), "--config", "tiny", "--out", str(tmp_path)])
     assert bad_data.exit_code != 0 and "manifest.json" in bad_data.output
     assert all(len(r.output.strip().splitlines()) == 1 for r in (unknown, nothing, no_checkpoint, bad_data))

@@ -14,6 +14,7 @@ from onebev_model.checkpointing import Checkpoint
 from onebev_model.model_config import preset_config
 from onebev_model.training_config import PRESETS
 from stitcher.classes import NUSCENES_CLASSES
+from stitcher.errors import ConfigError
 from stitcher.sources.release import LAYOUTS
 from tests.support import authors_state, save_authors_checkpoint, tiny_network
 
@@ -69,7 +70,7 @@ def test_the_released_networks_are_model_presets_of_their_training_presets_and_d
     for model_preset, network in RELEASED_NETWORKS.items():
         assert PRESETS[network.training_preset].model_preset == model_preset
         assert preset_config(model_preset).num_classes == len(LAYOUTS[network.dataset].classes)
-    with pytest.raises(AuthorsCheckpointError, match="^--preset onebev-tiny: .*onebev-nuscenes, onebev-deepaccident$"):
+    with pytest.raises(ConfigError, match="^preset onebev-tiny: .*onebev-nuscenes, onebev-deepaccident$"):
         released_network("onebev-tiny")
 
 
@@ -83,7 +84,7 @@ def test_the_preset_is_told_by_the_head(model_preset):
 def test_a_head_of_no_released_network_asks_for_the_preset():
     with torch.device("meta"):
         state = authors_state(build_model("onebev-tiny", num_classes=3))
-    with pytest.raises(AuthorsCheckpointError, match=r"^x\.pth: .* has 3 outputs\); give --preset \(onebev-nuscenes"):
+    with pytest.raises(AuthorsCheckpointError, match=r"^x\.pth: .* has 3 outputs\); name the preset \(onebev-nuscenes"):
         infer_preset(state, "x.pth")
     with pytest.raises(AuthorsCheckpointError, match="has None outputs"):
         infer_preset({"backbone.w": torch.zeros(1)}, "x.pth")

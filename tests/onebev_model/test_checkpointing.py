@@ -15,7 +15,7 @@ import torch
 from onebev_model.checkpointing import Checkpoint, copy_atomic
 from onebev_model.training import train
 from onebev_model.training_config import resolve
-from stitcher.errors import DataError, OneBevError
+from stitcher.errors import DataError
 from stitcher.formats.atomic import WriteError
 from tests.support import remount, small_file_system, temporaries, write_toy_shards
 
@@ -83,8 +83,8 @@ def test_a_v01_checkpoint_loads_into_the_current_layout(trained, tmp_path):
 
 
 def test_what_is_no_checkpoint_is_refused_naming_the_file(trained, tmp_path):
-    with pytest.raises(OneBevError, match=f"^--resume: no checkpoint at {tmp_path}/none.pt$"):
-        Checkpoint.load(tmp_path / "none.pt", "--resume")
+    with pytest.raises(DataError, match=f"^{tmp_path}/none.pt: no checkpoint there$"):
+        Checkpoint.load(tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(DataError, match=f"^{tmp_path}/junk.pt: not a readable onebev checkpoint"):
         Checkpoint.load(tmp_path / "junk.pt")

@@ -15,7 +15,7 @@ from onebev_model.data import ShardDataset
 from onebev_model.inference import evaluate_split, load_trained, predict_image_file, predict_stored_frame
 from onebev_model.training_config import resolve
 from stitcher.classes import NUSCENES_CLASSES
-from stitcher.errors import OneBevError
+from stitcher.errors import ConfigError, OneBevError
 from tests.support import write_toy_shards
 
 CPU = torch.device("cpu")
@@ -53,7 +53,7 @@ def test_an_image_file_predicts_as_the_same_stored_frame(toy, trained, tmp_path)
     loose = predict_image_file(trained, tmp_path / "pano.png")
     assert np.array_equal(loose.probabilities, stored.probabilities)
     assert loose.truth is None and loose.range_m is None and stored.range_m == [-50, 50, -50, 50]
-    with pytest.raises(OneBevError, match="--index"):
+    with pytest.raises(ConfigError, match="^index 3: outside 0..2 of split 'val'"):
         predict_stored_frame(trained, toy, "val", 3)
 
 
@@ -92,5 +92,5 @@ def test_eval_json_holds_every_threshold_and_ring(toy, trained):
 def test_the_baseline_needs_a_label_prior(toy, tmp_path):
     imported = load_trained(write_checkpoint(tmp_path / "imported.pt", list(NUSCENES_CLASSES), prior=False), CPU)
     assert imported.label_prior is None and evaluate_split(imported, toy, "val", num_workers=0).prior is None
-    with pytest.raises(OneBevError, match="--baseline"):
+    with pytest.raises(ConfigError, match="^baseline: .*imported.pt holds no label prior"):
         evaluate_split(imported, toy, "val", baseline=True)

@@ -139,7 +139,7 @@ def test_an_imported_checkpoint_is_not_resumed(tmp_path):
     write_checkpoint(read_authors_checkpoint(source), last, training_preset="tiny", dataset="nuscenes-360",
                      classes=NUSCENES_CLASSES)
     toy = write_toy_shards(tmp_path / "toy", {"train": 2})
-    refusal = (f"--resume: {last} holds no optimiser state to continue from (an imported checkpoint has none); "
+    refusal = (f"{last}: holds no optimiser state to continue from (an imported checkpoint has none); "
                "start a new run in another folder")
     with pytest.raises(OneBevError) as from_the_cli:  # onebev-train --resume reads the run's config first
         saved_config(last.parent)
