@@ -21,7 +21,7 @@ import numpy as np
 from stitcher.classes import NUSCENES_CAMERAS
 from stitcher.stitching.camera import Rig
 from stitcher.stitching.lut import LookupTable
-from stitcher.stitching.remap import SEG_CAMERA, SEG_COL, SEG_HEIGHT, SEG_OFFSET, SEG_ROW, SEG_WIDTH
+from stitcher.stitching.remap import SEG_CAMERA, SEG_COL, SEG_HEIGHT, SEG_ROW, SEG_WIDTH
 
 SCENE_0061 = Path(__file__).resolve().parents[1] / "tests" / "data" / "nuscenes-scene-0061"
 

@@ -129,11 +129,6 @@ def checkpoint_config(saved: Mapping[str, Any]) -> TrainConfig:
     return TrainConfig.from_dict(saved["train_config"], legacy_model=saved.get("model_config"))
 
 
-def rebuild_model(saved: Mapping[str, Any]) -> OneBEV:
-    """The trained network of a ``torch.load``ed checkpoint dict (CPU, eval mode), as docs/checkpoint.md reads one."""
-    return Checkpoint.from_dict(saved).network()
-
-
 class _ErrorKeepingFile:
     """A binary file for ``torch.save`` that keeps the OSError of a write the file system refused.
 

@@ -31,7 +31,6 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-import shapely
 import torch
 from nuscenes.utils.data_classes import Box
 from pyquaternion import Quaternion
@@ -503,3 +502,47 @@ def tiny_network() -> OneBEV:
         if buffer.is_floating_point():
             buffer.uniform_(0.5, 1.5)
     return model
+
+
+STATS_SIDE = 20  # small labels keep the shards tiny; statistics do not depend on the grid size
+
+
+def stats_label(**pixels: int) -> np.ndarray:
+    """A (6, STATS_SIDE, STATS_SIDE) nuScenes label with the first ``n`` cells (row-major) of each named class set."""
+    bev = np.zeros((len(NUSCENES_CLASSES), STATS_SIDE, STATS_SIDE), np.uint8)
+    for name, n in pixels.items():
+        bev[NUSCENES_CLASSES.index(name)].reshape(-1)[:n] = 1
+    return bev
+
+
+# stop_line: exactly 1 pixel in train-0 (not present) and exactly 2 in train-1 (present); ped_crossing
+# has pixels but is never present; train-2 is empty; classes overlap as on a real map.
+HAND_MADE_STATS = {
+    "train": [stats_label(drivable_area=200, stop_line=1, divider=2),
+              stats_label(drivable_area=STATS_SIDE * STATS_SIDE, stop_line=2, ped_crossing=1),
+              stats_label()],
+    "val": [stats_label(carpark_area=2, walkway=30), stats_label(walkway=1, drivable_area=7)],
+}
+
+
+def largest_blob_centre(image_rgb: np.ndarray, colour: np.ndarray) -> tuple[float, float, int]:
+    """(x, y, area) of the largest connected region of exactly ``colour`` (legend swatches are smaller)."""
+    mask = np.all(image_rgb == colour, axis=2).astype(np.uint8)
+    n, _, stats, centres = cv2.connectedComponentsWithStats(mask)
+    assert n > 1, f"colour {colour} not in the picture"
+    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return float(centres[best][0]), float(centres[best][1]), int(stats[best, cv2.CC_STAT_AREA])
+
+
+def corner_label() -> np.ndarray:
+    """walkway ahead-left, carpark behind-right, drivable area around the ego vehicle."""
+    bev = np.zeros((6, 200, 200), np.uint8)
+    bev[NUSCENES_CLASSES.index("walkway"), :50, 150:] = 1  # i small = left, j large = ahead
+    bev[NUSCENES_CLASSES.index("carpark_area"), 150:, :50] = 1
+    bev[0, 80:120, 80:120] = 1
+    return bev
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)

@@ -1,7 +1,8 @@
 """The reference documentation in docs/ against what the code writes.
 
-Every key of real manifests (``onebev-build nuscenes`` and ``deepaccident`` on tiny synthetic roots, with the
-options that add optional keys, and ``onebev-import dataset`` with a skipped frame) must be named in
+Every key of real manifests (the build pipeline on tiny synthetic nuScenes and DeepAccident roots, with the
+options that add optional keys, and on a release with a skipped frame, as ``onebev-import dataset`` runs it) must
+be named in
 docs/shards.md, and every key of a checkpoint written by a one-epoch training run in docs/checkpoint.md, as a
 dotted path in backquotes (``splits.<split>.shards[].sha256``). The pages' code examples run on those files.
 """
@@ -9,21 +10,27 @@ dotted path in backquotes (``splits.<split>.shards[].sha256``). The pages' code 
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any
 
-import click
 import pytest
 import shapely
 import torch
-from click.testing import CliRunner
 
-from cli.build import main as build_main
-from cli.import_ import main as import_main
 from onebev_model.training import train
 from onebev_model.training_config import resolve
+from stitcher.build import BuildOptions, prepare_build, run_build
+from stitcher.classes import DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS
 from stitcher.formats.shards import read_manifest
+from stitcher.sources.base import DataSource
+from stitcher.sources.deepaccident import DeepAccidentSource
+from stitcher.sources.nuscenes import NuScenesSource
+from stitcher.sources.nuscenes_objects import ObjectLabels
+from stitcher.sources.release import ReleaseSource
+from stitcher.stitching.camera_subset import CameraSubset
+from stitcher.stitching.geometry import CalibratedGeometry
 from stitcher.synth import make_deepaccident, make_nuscenes
 from stitcher.synth.release import make_release
 from tests.support import write_toy_shards
@@ -68,10 +75,10 @@ def python_block(page: str, heading: str) -> str:
     return re.search(r"```python\n(.*?)```", text, re.S)[1]
 
 
-def invoke(main: click.Command, *args: str) -> None:
-    """Run a command in this process; it must succeed."""
-    result = CliRunner().invoke(main, list(args), catch_exceptions=False)
-    assert result.exit_code == 0, result.output
+def build(source: DataSource, out: Path, splits: list[str] | None = None, **options: Any) -> Path:
+    """Build ``source`` into ``out`` with one worker, as ``onebev-build`` / ``onebev-import dataset`` do."""
+    run_build(prepare_build(source, out, options=BuildOptions(workers=1, **options), splits=splits))
+    return out
 
 
 def plant_invalid_polygon(root: Path) -> None:
@@ -92,10 +99,9 @@ def nuscenes_build(tmp_path_factory) -> Path:
     base = tmp_path_factory.mktemp("docs-nuscenes")
     make_nuscenes(base / "root", scenes=1, frames_per_scene=1, image_size=(160, 90))
     plant_invalid_polygon(base / "root")
-    invoke(build_main, "nuscenes", "--root", str(base / "root"), "--version", "v1.0-mini", "--out", str(base / "out"),
-           "--splits", "mini_train", "--workers", "1", "--classes", "map+objects", "--min-visibility", "2",
-           "--geometry", "calibrated", "--sphere-radius", "inf", "--cameras", "CAM_FRONT")
-    return base / "out"
+    front = CameraSubset.parse("CAM_FRONT", NUSCENES_CAMERAS)
+    source = NuScenesSource(base / "root", "v1.0-mini", objects=ObjectLabels(min_visibility=2))
+    return build(source, base / "out", ["mini_train"], geometry=CalibratedGeometry(math.inf), cameras=front)
 
 
 @pytest.fixture(scope="module")
@@ -104,12 +110,13 @@ def manifests(nuscenes_build, tmp_path_factory) -> list[dict]:
     base = tmp_path_factory.mktemp("docs-others")
     make_deepaccident(base / "deepaccident", scenarios_per_split={"train": 1, "val": 0, "test": 0},
                       frames_per_scenario=1, image_size=(64, 36), bev_size=40)
-    invoke(build_main, "deepaccident", "--root", str(base / "deepaccident"), "--out", str(base / "da-out"),
-           "--splits", "train", "--workers", "1", "--cameras", "Camera_Front")
+    front = CameraSubset.parse("Camera_Front", DEEPACCIDENT_CAMERAS)
+    build(DeepAccidentSource(base / "deepaccident", cameras=front), base / "da-out", ["train"], cameras=front)
     stems = make_release(base / "release", "nuscenes-360", {"train": 2})
     (base / "release" / "bev" / f"{stems['train'][0]}.h5").unlink()
-    invoke(import_main, "dataset", "--root", str(base / "release"), "--out", str(base / "release-out"),
-           "--workers", "1", "--skip-bad")
+    release = ReleaseSource(base / "release")
+    build(release, base / "release-out", geometry=release.geometry, codec=release.codec, quality=release.quality,
+          skip_bad=True)
     found = [read_manifest(out) for out in (nuscenes_build, base / "da-out", base / "release-out")]
     assert found[0]["source"]["map_repairs"] and found[2]["skipped"]  # the optional keys are there to check
     return found

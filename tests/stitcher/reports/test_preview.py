@@ -1,23 +1,19 @@
-"""Palettes, BEV screen orientation, the preview pictures and ``onebev-show``."""
+"""Palettes, BEV screen orientation and the preview pictures (``onebev-show`` itself: tests/cli/test_show.py)."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
-import cv2
 import matplotlib.style
 import numpy as np
 import pytest
-from click.testing import CliRunner
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
-from cli.show import main as show_main
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CLASSES, NUSCENES_CLASSES, NUSCENES_OBJECT_CLASSES
 from stitcher.errors import OneBevError
 from stitcher.reports.palette import bev_to_screen, colorize, draw_order, palette
 from stitcher.reports.preview import frame_figure, frame_figure_size_px, prediction_figure, prediction_figure_size_px
-from tests.support import write_shard_set
+from tests.support import corner_label, largest_blob_centre, read_rgb
 
 DATASETS = {"nuscenes-360": NUSCENES_CLASSES, "deepaccident-360": DEEPACCIDENT_CLASSES,
             "deepaccident": CARLA_TAGS}
@@ -98,29 +94,6 @@ def test_bev_to_screen_puts_forward_up_and_left_on_the_left(size, data):
     assert list(zip(*np.nonzero(screen[1]))) == [(size - 1 - j, i)]
 
 
-def largest_blob_centre(image_rgb: np.ndarray, colour: np.ndarray) -> tuple[float, float, int]:
-    """(x, y, area) of the largest connected region of exactly ``colour`` (legend swatches are smaller)."""
-    mask = np.all(image_rgb == colour, axis=2).astype(np.uint8)
-    n, _, stats, centres = cv2.connectedComponentsWithStats(mask)
-    assert n > 1, f"colour {colour} not in the picture"
-    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    return float(centres[best][0]), float(centres[best][1]), int(stats[best, cv2.CC_STAT_AREA])
-
-
-def corner_label() -> np.ndarray:
-    """walkway ahead-left, carpark behind-right, drivable area around the ego vehicle."""
-    bev = np.zeros((6, 200, 200), np.uint8)
-    bev[NUSCENES_CLASSES.index("walkway"), :50, 150:] = 1  # i small = left, j large = ahead
-    bev[NUSCENES_CLASSES.index("carpark_area"), 150:, :50] = 1
-    bev[0, 80:120, 80:120] = 1
-    return bev
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
-
-
 @pytest.mark.parametrize("global_style", ["default", "seaborn-v0_8-whitegrid"])  # the devkit's import sets the latter
 def test_frame_figure_shows_the_map_forward_up(tmp_path, global_style):
     pano = np.zeros((60, 960, 3), np.uint8)
@@ -162,42 +135,3 @@ def test_prediction_figure_size(tmp_path, with_pano, with_gt):
     out = tmp_path / "pred.png"
     prediction_figure(pano, probabilities, gt, "deepaccident-360", DEEPACCIDENT_CLASSES, out)
     assert read_rgb(out).shape[1::-1] == prediction_figure_size_px(with_pano, with_gt)
-
-
-@pytest.fixture(scope="module")
-def shard_set(tmp_path_factory) -> Path:
-    pano = cv2.imencode(".jpg", np.full((600, 9600, 3), 128, np.uint8))[1].tobytes()
-    labels = [corner_label(), np.roll(corner_label(), 30, axis=2), np.zeros((6, 200, 200), np.uint8)]
-    return write_shard_set(tmp_path_factory.mktemp("show"), {"val": labels}, pano=pano)
-
-
-def test_show_writes_the_preview_of_the_chosen_frame(shard_set, tmp_path):
-    out = tmp_path / "preview.png"
-    result = CliRunner().invoke(show_main, [str(shard_set), "--split", "val", "--index", "2", "--out", str(out)])
-    assert result.exit_code == 0, result.output
-    assert "val-2" in result.output  # frame 2 lives in the second shard (2 frames per shard)
-    image = read_rgb(out)
-    assert image.shape[1::-1] == frame_figure_size_px(with_pano=True)
-    walkway = palette("nuscenes-360")[NUSCENES_CLASSES.index("walkway")]
-    # frame 2 is empty: walkway appears only as its small legend swatch
-    assert largest_blob_centre(image, walkway)[2] < 40 * 40
-
-
-@pytest.mark.parametrize("args,needle", [
-    (["--index", "3"], "0..2"),
-    (["--split", "train"], "train"),
-])
-
-
-def test_show_errors_are_one_line(shard_set, tmp_path, args, needle):
-    result = CliRunner().invoke(show_main, [str(shard_set), "--out", str(tmp_path / "x.png"), *args])
-    assert result.exit_code != 0
-    message = result.output.strip()
-    assert message.startswith("Error: ") and "\n" not in message and needle in message
-    assert not (tmp_path / "x.png").exists()
-
-
-def test_show_names_the_shard_of_a_corrupt_panorama(tmp_path):
-    out = write_shard_set(tmp_path / "bad", {"val": [corner_label()]}, pano=b"\xff\xd8 not a jpeg")
-    result = CliRunner().invoke(show_main, [str(out), "--out", str(tmp_path / "x.png")])
-    assert result.exit_code != 0 and "shard-00000.h5" in result.output and "pano" in result.output
