@@ -6,7 +6,7 @@ take a frame apart: panorama check, labels (inflated by ``stitcher.formats.h5def
 where it is missing: the row names which), and the shard write (HDF5 append with gzip-1 labels, then
 the commit: the sha256 of the whole file, computed while the fsync waits for the disk; per frame). The
 sha256 of that shard file alone is shown below it, and added to the read floor as "best any import can
-do here": work that no import writing the manifest of DESIGN.md section 4 can skip, so it bounds what
+do here": work that no import writing the manifest of docs/shards.md can skip, so it bounds what
 one worker reaches on this CPU (one without SHA instructions hashes at ~180 MB/s). Files are read once
 before timing (a warm page cache, as a second pass over a local copy sees). Panoramas are 1.2 MB like
 the real ones; labels are gzip-9 int64 (NuScenes-360, 6 classes) or int32 (DeepAccident-360, 17

@@ -21,9 +21,13 @@ from stitcher.build import (CODECS, BuildEstimate, BuildOptions, BuildSummary, P
                             write_manifest_only)
 from stitcher.classes import CLASS_SETS, DEEPACCIDENT_CAMERAS, NUSCENES_CAMERAS, NUSCENES_CLASS_LAYERS
 from stitcher.errors import OneBevError
+from stitcher.formats.codec import PNG_DEFAULT_LEVEL
 from stitcher.sources.base import DataSource
 from stitcher.stitching.camera_subset import CameraSubset
 from stitcher.stitching.geometry import DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, Geometry, resolve
+
+QUALITY_HELP = f"JPEG quality (for png: the zlib level 1..9; a value above 9 gives level {PNG_DEFAULT_LEVEL})."
+"""``--quality`` of every command that encodes panoramas (``onebev-build``, ``onebev-stitch``)."""
 
 
 def build_options(command: Callable) -> Callable:
@@ -50,7 +54,7 @@ def build_options(command: Callable) -> Callable:
         click.option("--codec", type=click.Choice(CODECS), default="jpeg", show_default=True,
                      help="Panorama encoding."),
         click.option("--quality", type=click.IntRange(1, 100), default=95, show_default=True,
-                     help="JPEG quality (for png: the zlib level, values above 9 mean 9)."),
+                     help=QUALITY_HELP),
         click.option("--limit", type=click.IntRange(min=1), default=None,
                      help="Only the first N frames of each split (a quick look)."),
         click.option("--skip-bad", is_flag=True,

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from cli.build import QUALITY_HELP
 from cli.errors import OneLineCommand, user_error
 from cli.progress import ProgressBar
 from cli.version import version_option
@@ -29,7 +30,7 @@ from stitcher.stitching.stitch_folder import SUMMARY_FILE, StitchOptions, stitch
               help=f"Radius of the sphere the views meet on, metres or inf [default: {DEFAULT_SPHERE_RADIUS_M:g}].")
 @click.option("--codec", type=click.Choice(CODECS), default="jpeg", show_default=True, help="Panorama encoding.")
 @click.option("--quality", type=click.IntRange(1, 100), default=95, show_default=True,
-              help="JPEG quality (for png: the zlib level, values above 9 mean 9).")
+              help=QUALITY_HELP)
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Worker processes [default: the cores this process may use].")
 @click.option("--skip-bad", is_flag=True, help="Skip frames missing a camera or with a corrupt image (listed in "

@@ -1,9 +1,9 @@
-"""Training and evaluation samples read from the HDF5 shards (DESIGN.md section 4).
+"""Training and evaluation samples read from the HDF5 shards (docs/shards.md).
 
 A :class:`ShardDataset` indexes frames from the manifest's per-shard frame counts, so building it
 opens no HDF5 file: each DataLoader worker opens the shards it touches itself (h5py handles never
-cross into a worker). :func:`shard_loader` starts the workers from a clean forkserver process. A sample is the panorama decoded by ``stitcher.formats.codec``, resized to the
-network input with bilinear interpolation (as the reference pipeline does), converted to RGB, plus
+cross into a worker). :func:`shard_loader` starts the workers from a clean forkserver process. A sample
+is the panorama decoded by ``stitcher.formats.codec``, resized to the network input with bilinear interpolation (as the reference pipeline does), converted to RGB, plus
 its BEV masks; :func:`collate` turns a list of samples into float tensors. A frame that cannot be read (a
 damaged or cut shard) is a one-line DataError naming the shard file, the frame, the split and ``onebev-verify``
 (:meth:`ShardDataset.broken_frame`), from a DataLoader worker too (:func:`worker_error_message`).

@@ -90,7 +90,7 @@ def ring_masks(grid_size: Sequence[int], range_m: Sequence[float],
     """Cells of an (X, Y) BEV grid by distance ring: ``"0-20m"`` -> (X, Y) bool, and so on for each pair of
     ``edges_m``. A cell's distance is that of its centre from the ego (the grid's metric origin);
     ``range_m`` is the manifest's ``[xmin, xmax, ymin, ymax]`` and cell ``i`` is centred at
-    ``xmin + i * cell`` (the devkit's pixel centres, DESIGN.md section 3)."""
+    ``xmin + i * cell`` (the devkit's pixel centres, docs/bev.md)."""
     size_x, size_y = grid_size
     xmin, xmax, ymin, ymax = range_m
     x = xmin + torch.arange(size_x, dtype=torch.float64) * (xmax - xmin) / size_x

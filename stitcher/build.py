@@ -1,4 +1,4 @@
-"""The one build pipeline: a data source's planned frames -> HDF5 shards + manifest (DESIGN.md section 4).
+"""The one build pipeline: a data source's planned frames -> HDF5 shards + manifest (docs/shards.md).
 
 Stages, all driven by :func:`prepare_build` then :func:`run_build`:
 
@@ -126,7 +126,8 @@ class BuildOptions:
 
     def __post_init__(self) -> None:
         if not isinstance(self.geometry, Geometry):
-            raise TypeError(f"geometry must be a stitcher.stitching.geometry.Geometry (see resolve), got {self.geometry!r}")
+            raise TypeError(f"geometry must be a stitcher.stitching.geometry.Geometry (see resolve), "
+                            f"got {self.geometry!r}")
         problems = {
             "codec": self.codec not in CODECS and f"choose from {', '.join(CODECS)}",
             "quality": not 1 <= self.quality <= 100 and "must be in 1..100",

@@ -1,4 +1,4 @@
-"""Class lists and camera orders of the two benchmarks (DESIGN.md sections 2 and 3)."""
+"""Class lists and camera orders of the two benchmarks (docs/panorama.md and docs/bev.md)."""
 
 from __future__ import annotations
 

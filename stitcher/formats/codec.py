@@ -17,7 +17,8 @@ from stitcher.formats.jpeg import SOI, require_end_marker
 
 CODECS = ("jpeg", "png")
 _EXTENSIONS = {"jpeg": ".jpg", "png": ".png"}
-_PNG_DEFAULT_LEVEL = 3
+PNG_DEFAULT_LEVEL = 3
+"""The zlib level of a png panorama whose ``quality`` is no level (0..9)."""
 
 
 def decode_image_bytes(data: bytes, name: str) -> np.ndarray:
@@ -56,7 +57,7 @@ def encode_panorama(image: np.ndarray, codec: str = "jpeg", quality: int = 95) -
     if codec == "jpeg":
         params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
     else:
-        level = int(quality) if 0 <= quality <= 9 else _PNG_DEFAULT_LEVEL
+        level = int(quality) if 0 <= quality <= 9 else PNG_DEFAULT_LEVEL
         params = [cv2.IMWRITE_PNG_COMPRESSION, level]
     ok, buffer = cv2.imencode(_EXTENSIONS[codec], image, params)
     if not ok:
@@ -68,3 +69,4 @@ def decode_panorama(data: bytes, source: str = "panorama") -> np.ndarray:
     """Decode an encoded panorama (as stored in a shard) to (H, W, 3) uint8 BGR; ``source`` (e.g. the
     shard and frame) names it in errors, which include a truncated JPEG (DataError)."""
     return decode_image_bytes(data, source)
+

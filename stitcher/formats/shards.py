@@ -1,4 +1,4 @@
-"""The onebev shard format, version 1 (DESIGN.md section 4): HDF5 shards plus one JSON manifest.
+"""The onebev shard format, version 1 (docs/shards.md): HDF5 shards plus one JSON manifest.
 
 A shard holds N frames: ``pano`` (N,) variable-length uint8 (the encoded panorama), ``bev`` (N, C, H, W)
 uint8 in {0, 1} (one frame per chunk, gzip level 1), ``frame_id`` and ``scene`` (N,) UTF-8 strings,
@@ -382,7 +382,7 @@ def _check_shard(file: h5py.File) -> None:
 
 def make_manifest(*, dataset: str, classes: Sequence[str], panorama: dict, bev: dict, splits: dict,
                   skipped: list, source: dict) -> dict:
-    """A manifest dict (DESIGN.md section 4) with ``format``, ``format_version`` and ``tool`` filled in."""
+    """A manifest dict (docs/shards.md) with ``format``, ``format_version`` and ``tool`` filled in."""
     try:
         version = importlib.metadata.version("onebev")
     except importlib.metadata.PackageNotFoundError:  # running from a source tree that was never installed

@@ -4,7 +4,7 @@ One palette per dataset, keyed by class name (a nuScenes-360 build may hold the 
 the objects), shared by ``onebev-stats --plot``, ``onebev-show`` and ``onebev-predict``, so a
 class has the same colour in every picture the toolkit draws.
 
-Screen orientation of a BEV label array ``labels[c, i, j]`` (DESIGN.md section 3): ``i`` is the lidar x
+Screen orientation of a BEV label array ``labels[c, i, j]`` (docs/bev.md): ``i`` is the lidar x
 index (i = 0 is the far LEFT of the vehicle, x grows to its right) and ``j`` the forward index (j = 0 is
 behind, j = size - 1 ahead). :func:`bev_to_screen` maps it to ``image[row, col]`` with forward UP and
 left on the left: ``row = size - 1 - j``, ``col = i``. The ego vehicle sits at the centre. DeepAccident-360

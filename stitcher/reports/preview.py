@@ -127,7 +127,7 @@ def frame_figure(pano_bgr: np.ndarray | None, bev_masks: np.ndarray, dataset: st
 
     Args:
         pano_bgr: (H, W, 3) uint8 BGR panorama (as cv2 decodes it), or None to leave it out.
-        bev_masks: (C, S, S) label masks in the shard layout ``[c, i, j]`` (DESIGN.md section 3).
+        bev_masks: (C, S, S) label masks in the shard layout ``[c, i, j]`` (docs/bev.md).
         dataset: palette name ("nuscenes-360", "deepaccident-360").
         classes: the C class names, in label order (legend text).
         out_path: the PNG to write.

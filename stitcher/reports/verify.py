@@ -1,7 +1,7 @@
 """Check a shard folder (a build, an import or a copy of either) against its own ``manifest.json``.
 
 A manifest records each shard's sha256 and frame count, the classes, the panorama size and the label
-grid (DESIGN.md section 4). :func:`verify_shard_set` recomputes every shard's sha256 and reads every
+grid (docs/shards.md). :func:`verify_shard_set` recomputes every shard's sha256 and reads every
 shard's attributes and datasets back, so a copy that lost, truncated or changed a file is found;
 ``deep`` also decodes every panorama (:func:`stitcher.formats.codec.decode_panorama`, what training reads) and
 reads every label, to name the frames a damaged shard can no longer give. The sha256 finds any changed

@@ -29,7 +29,7 @@ from stitcher.sources.nuscenes_map import MapGeometryError, MapRepairs, rasteriz
 from stitcher.sources.nuscenes_objects import ObjectLabels, frame_boxes, rasterize_boxes
 from stitcher.stitching.camera import Rig, RigPool
 
-# Splits each release holds (DESIGN.md section 4 names only these five).
+# Splits each release holds (docs/shards.md names only these five).
 VERSION_SPLITS = {
     "v1.0-trainval": ("train", "val"),
     "v1.0-mini": ("mini_train", "mini_val"),
@@ -219,7 +219,7 @@ class NuScenesSource(DataSource):
         )
 
     def labels(self, frame: FrameRef) -> np.ndarray:
-        """(C, 200, 200) uint8 label of the frame's 100 m patch around LIDAR_TOP (DESIGN.md section 3).
+        """(C, 200, 200) uint8 label of the frame's 100 m patch around LIDAR_TOP (docs/bev.md).
 
         The six map classes, then (map+objects) the object classes in the same grid. A map record
         shapely fails on near the patch is this frame's BadFrameError (``skip_bad`` skips it).

@@ -1,7 +1,7 @@
 """nuScenes-360 BEV labels from the map expansion: the devkit's ``get_map_mask``, fixed and fast.
 
 The label of a frame is the devkit's map mask of a 100 m x 100 m patch centred on LIDAR_TOP and turned
-with the lidar's yaw (DESIGN.md section 3), one channel per class of ``NUSCENES_CLASSES``; a class made of
+with the lidar's yaw (docs/bev.md), one channel per class of ``NUSCENES_CLASSES``; a class made of
 several map layers (``divider``, ``drivable_area`` with ``segments``) is the OR of their masks.
 
 Four things differ from calling the devkit directly; none changes a mask the devkit can draw:

@@ -6,8 +6,8 @@ pedestrian) after the six map classes. A box belongs to the class whose prefix s
 visibility token (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 % visible) is below the chosen minimum
 are dropped (Cross-View Transformers' vehicle benchmark uses 2).
 
-The footprints use the map labels' grid exactly (``stitcher.sources.nuscenes_map``, DESIGN.md
-section 3): the patch is centred on LIDAR_TOP and turned with the yaw of the lidar x-axis, cell
+The footprints use the map labels' grid exactly (``stitcher.sources.nuscenes_map``, docs/bev.md):
+the patch is centred on LIDAR_TOP and turned with the yaw of the lidar x-axis, cell
 ``[i, j]`` has its centre at lidar ``(x, y) = (-50 + 0.5 i, -50 + 0.5 j)`` m (where the devkit's
 ``get_map_mask`` puts pixel centres). A footprint is drawn as Lift-Splat-Shoot draws it: its four corners
 rounded to the nearest cell, then ``cv2.fillPoly`` (:func:`rasterize_boxes`). Box height, roll and pitch are

@@ -2,7 +2,7 @@
 
 A consumer 360-degree camera writes an equirectangular image: W = 2 H pixels, column c at longitude
 ``(c + 0.5) / W * 360 - 180`` degrees (0 = the image centre, increasing to the right) and row y at
-latitude ``90 - (y + 0.5) / H * 180`` degrees. Our panoramas (DESIGN.md section 2, ``stitcher.stitching.panorama``)
+latitude ``90 - (y + 0.5) / H * 180`` degrees. Our panoramas (docs/panorama.md, ``stitcher.stitching.panorama``)
 cover every azimuth but only the elevations of the authors' canvas rows 150..749, about +16.7 to -16.7
 degrees. :func:`equirect_to_panorama` samples the photo at exactly the rays of our panorama's pixels:
 column k at longitude ``column_azimuth(k) + yaw``, row r at latitude ``row_elevation(r)``, bilinear,

@@ -506,7 +506,8 @@ def default_cache_dir() -> Path:
 
 def _check(rig: Rig, geometry: Geometry) -> None:
     if not isinstance(geometry, Geometry):
-        raise TypeError(f"expected a stitcher.stitching.geometry.Geometry, got {geometry!r} (see stitcher.stitching.geometry.resolve)")
+        raise TypeError(f"expected a stitcher.stitching.geometry.Geometry, got {geometry!r} "
+                        "(see stitcher.stitching.geometry.resolve)")
     geometry.check_rig(rig)
 
 

@@ -1,4 +1,4 @@
-"""The panorama coordinate frame shared by every geometry (DESIGN.md section 2).
+"""The panorama coordinate frame shared by every geometry (docs/panorama.md).
 
 The panorama frame is right-handed with x to the right, y forward and z up; its forward axis is
 the yaw of CAM_FRONT's optical axis, projected on the ego frame's horizontal plane. Column k of a

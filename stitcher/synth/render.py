@@ -144,7 +144,7 @@ def render_panorama(scene: Scene | World, viewpoint: np.ndarray, front_yaw: floa
                     height: int = PANO_HEIGHT, width: int = PANO_WIDTH) -> np.ndarray:
     """The ideal (height, width, 3) BGR panorama seen from ``viewpoint`` (ego metres).
 
-    Panorama frame of DESIGN.md section 2, its forward axis at ``front_yaw`` (radians, ego frame).
+    Panorama frame of docs/panorama.md, its forward axis at ``front_yaw`` (radians, ego frame).
     """
     rays = ray_directions(height, width).reshape(-1, 3) @ (pose.rotation @ panorama_to_ego(front_yaw)).T
     return render_rays(scene, pose.to_global(viewpoint)[None, :], rays).reshape(height, width, 3)

@@ -1,4 +1,5 @@
-"""Pillar anchors against the panorama frame as the stitcher defines it (stitcher.stitching.panorama), and in the model."""
+"""Pillar anchors against the panorama frame as the stitcher defines it (stitcher.stitching.panorama), and in the
+model."""
 
 from __future__ import annotations
 

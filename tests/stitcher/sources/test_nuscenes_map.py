@@ -1,4 +1,4 @@
-"""nuScenes-360 map labels: equal to the (fixed) devkit's masks, axes as DESIGN.md section 3, clear errors."""
+"""nuScenes-360 map labels: equal to the (fixed) devkit's masks, axes as docs/bev.md, clear errors."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The panorama frame of DESIGN.md section 2."""
+"""The panorama frame of docs/panorama.md."""
 
 import numpy as np
 from hypothesis import given, strategies as st

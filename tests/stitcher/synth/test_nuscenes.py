@@ -160,7 +160,7 @@ def test_map_masks_show_each_layer_where_the_scenes_district_has_it(root, nusc, 
         polygons = maps[_location(nusc, sample)].get_map_mask(patch_box, 0.0, list(POLYGON_LAYERS), (CANVAS, CANVAS))
         assert polygons.shape == (8, CANVAS, CANVAS) and polygons.dtype == np.uint8
         masks = dict(zip(POLYGON_LAYERS, polygons))
-        try:  # devkit 1.2.0 crashes on a divider that leaves and re-enters the patch (DESIGN.md section 1)
+        try:  # devkit 1.2.0 crashes on a divider that leaves and re-enters the patch (docs/bev.md)
             masks.update(zip(ALL_LAYERS[8:], maps[_location(nusc, sample)].get_map_mask(
                 patch_box, 0.0, list(ALL_LAYERS[8:]), (CANVAS, CANVAS))))
         except TypeError as error:
