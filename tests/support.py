@@ -546,3 +546,15 @@ def corner_label() -> np.ndarray:
 def read_rgb(path: Path) -> np.ndarray:
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+
+
+def write_v01_checkpoint(saved: dict, path: Path) -> Path:
+    """``saved`` (a current checkpoint dict, changed in place) rewritten to ``path`` in the 0.1 layout: the network
+    config apart (``model_config``, ``model_name``) and the model fields among the training ones."""
+    cfg = saved.pop("train_config")
+    model = cfg.pop("model")
+    saved["model_config"], saved["model_name"] = model, cfg.pop("model_preset")
+    saved["train_config"] = {"model": saved["model_name"], **cfg, "input_size": model["input_size"],
+                             "normalization": None, "drop_path_rate": model["drop_path_rate"]}
+    torch.save(saved, path)
+    return path

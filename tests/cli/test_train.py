@@ -36,7 +36,7 @@ from onebev_model.training_config import PRESETS, TrainConfig, parse_value, reso
 from stitcher.errors import OneBevError
 from stitcher.reports.preview import prediction_figure_size_px
 from tests.support import (assert_fails_naming, flip_panorama_bytes, remount, small_file_system, temporaries,
-                           truncate_file, write_toy_shards)
+                           truncate_file, write_toy_shards, write_v01_checkpoint)
 
 # Two optimiser steps per epoch on four frames; a high drop-path rate makes the losses depend on the RNG state.
 TOY_OPTIONS = {"input_size": "32x512", "epochs": "3", "num_workers": "0", "warmup_epochs": "0",
@@ -273,14 +273,7 @@ def test_eval_command_reproduces_the_training_evaluation(toy, trained, tmp_path)
 
 def test_a_v01_checkpoint_still_evaluates_and_predicts(toy, trained, tmp_path):
     """0.1 kept the network config apart (``model_config``, ``model_name``) and the model fields among the training ones."""
-    saved = checkpoint(trained)
-    cfg = saved.pop("train_config")
-    model = cfg.pop("model")
-    saved["model_config"], saved["model_name"] = model, cfg.pop("model_preset")
-    saved["train_config"] = {"model": saved["model_name"], **cfg, "input_size": model["input_size"],
-                             "normalization": None, "drop_path_rate": model["drop_path_rate"]}
-    old = tmp_path / "v01.pt"
-    torch.save(saved, old)
+    old = write_v01_checkpoint(checkpoint(trained), tmp_path / "v01.pt")
     assert checkpoint_config(checkpoint(tmp_path, "v01.pt")) == checkpoint_config(checkpoint(trained))
     runs = {name: CliRunner().invoke(eval_main, ["--data", str(toy), "--checkpoint", str(path), "--split", "mini_val",
                                                  "--json", str(tmp_path / f"{name}.json"), "--device", "cpu"])

@@ -17,7 +17,7 @@ from onebev_model.training import train
 from onebev_model.training_config import resolve
 from stitcher.errors import DataError
 from stitcher.formats.atomic import WriteError
-from tests.support import remount, small_file_system, temporaries, write_toy_shards
+from tests.support import remount, small_file_system, temporaries, write_toy_shards, write_v01_checkpoint
 
 TRAINING_KEYS = ["model", "train_config", "optimizer", "scheduler", "scaler", "epoch", "step", "rng", "best_miou",
                  "classes", "dataset", "label_prior"]
@@ -68,14 +68,7 @@ def test_a_training_checkpoint_round_trips_unchanged(trained, tmp_path):
 def test_a_v01_checkpoint_loads_into_the_current_layout(trained, tmp_path):
     """0.1 kept the network config apart (``model_config``, ``model_name``) and the model fields among the training
     ones; read, it is the current checkpoint, and written back, the current layout."""
-    saved = raw(trained)
-    cfg = saved.pop("train_config")
-    model = cfg.pop("model")
-    saved["model_config"], saved["model_name"] = model, cfg.pop("model_preset")
-    saved["train_config"] = {"model": saved["model_name"], **cfg, "input_size": model["input_size"],
-                             "normalization": None, "drop_path_rate": model["drop_path_rate"]}
-    torch.save(saved, tmp_path / "v01.pt")
-    old, current = Checkpoint.load(tmp_path / "v01.pt"), Checkpoint.load(trained)
+    old, current = Checkpoint.load(write_v01_checkpoint(raw(trained), tmp_path / "v01.pt")), Checkpoint.load(trained)
     assert old.train_config == current.train_config and list(old.to_dict()) == TRAINING_KEYS
     assert_same(old.to_dict(), current.to_dict())
     network = old.network()
