@@ -115,7 +115,7 @@ class ShardWriter:
         self._file: h5py.File | None = None
         self._fd: int | None = None
         self._reserved = 0
-        try:
+        with self._aborted_on_failure():
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = h5py.File(self._tmp, "w")
             self._fd = os.open(self._tmp, os.O_RDWR)
@@ -130,6 +130,12 @@ class ShardWriter:
                 "bev", shape=(0, *self.bev_shape), maxshape=(None, *self.bev_shape), dtype=np.uint8,
                 chunks=(1, *self.bev_shape), compression=BEV_COMPRESSION[0], compression_opts=BEV_COMPRESSION[1],
                 track_times=False)
+
+    @contextlib.contextmanager
+    def _aborted_on_failure(self) -> Iterator[None]:
+        """Whatever fails inside leaves no temporary file behind; an OSError becomes the one-line write failure."""
+        try:
+            yield
         except OSError as error:
             self.abort()
             raise write_failure(self.path, error) from None
@@ -195,7 +201,7 @@ class ShardWriter:
         """
         if self._file is None:
             raise ValueError(f"{self.path}: shard writer is already committed or aborted")
-        try:
+        with self._aborted_on_failure():
             self._reserve(sum(len(name) + len(scene) + 64 for name, scene in zip(self._names, self._scenes)))
             self._file.create_dataset("frame_id", data=np.array(self._names, dtype=object), dtype=_STRING,
                                       track_times=False)
@@ -209,12 +215,6 @@ class ShardWriter:
             os.close(self._fd)
             self._fd = None
             digest = commit(self._tmp, self.path, alongside=lambda: file_sha256(self._tmp))
-        except OSError as error:
-            self.abort()
-            raise write_failure(self.path, error) from None
-        except BaseException:
-            self.abort()
-            raise
         return digest
 
     def abort(self) -> None:
