@@ -1,4 +1,4 @@
-"""The paper's BEV metric (spec/model.md section 1.8) and the class-prior baseline.
+"""The paper's BEV metric (the authors' evaluation code; docs/facts.md) and the class-prior baseline.
 
 Counts are dataset-level: true/false positives and false negatives are summed over every pixel of
 every frame of the split, per class and threshold, and IoU is computed once at the end (not a mean

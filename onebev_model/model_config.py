@@ -2,7 +2,7 @@
 
 Every architectural choice of OneBEV is a field here, so that ``dataclasses.asdict(config)`` (JSON-safe) is
 all a checkpoint needs to rebuild the same network. Defaults are the authors' nuScenes-360 configuration
-(VMamba-T backbone, 4 Mamba View Transformation layers, 200x200 BEV grid); see ``spec/model.md``.
+(VMamba-T backbone, 4 Mamba View Transformation layers, 200x200 BEV grid), as the authors' released configs build them.
 """
 
 from __future__ import annotations

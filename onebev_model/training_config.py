@@ -8,7 +8,7 @@ applied by one function, :func:`apply_overrides`, to the training fields and to 
 :data:`MODEL_OPTIONS`; :func:`resolve` looks a preset up and applies them. Every refused value is a
 :class:`~stitcher.errors.ConfigError` naming its field.
 
-The paper presets reproduce the authors' released schedules (spec/model.md section 1.7): AdamW,
+The paper presets reproduce the authors' released schedules (their mmengine configs): AdamW,
 linear warm-up from 0.1x then cosine to 0, per optimiser step, 50 epochs, input 180x3200, and their
 batch: 4 GPUs x 2 = a global batch of 8 frames per optimiser step. A preset states the global batch
 and the per-process batch; the gradient accumulation follows from the number of processes
@@ -169,7 +169,7 @@ _PAPER = {"epochs": 50, "batch_size": 2, "global_batch": 8, "pretrained_backbone
 """What both paper presets share: 4 GPUs x 2 frames per optimiser step, from the ImageNet backbone."""
 
 PRESETS: dict[str, TrainConfig] = {
-    # spec/model.md 1.7: warm-up over epochs [0, 22), cosine over [22, 50); input 180x3200 (the model presets').
+    # The authors' configs: warm-up over epochs [0, 22), cosine over [22, 50); input 180x3200 (the model presets').
     "nuscenes-360": _preset("onebev-nuscenes", lr=5e-4, warmup_epochs=22, cosine_epochs=28, **_PAPER),
     "deepaccident-360": _preset("onebev-deepaccident", lr=8e-4, warmup_epochs=2, cosine_epochs=48, **_PAPER),
     # Sized so that the demo's synthetic nuScenes-360 set (onebev-synth --frames-per-scene 24, v1.0-mini

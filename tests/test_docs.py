@@ -158,12 +158,24 @@ def test_the_checkpoint_example_rebuilds_the_network(checkpoint_path, capsys) ->
     assert not namespace["model"].training and "nuscenes-360" in capsys.readouterr().out
 
 
+UNSHIPPED = re.compile(r"DESIGN\.md|STYLE\.md|shared folder|(?<![\w/.-])(shared|spec)/")
+"""The project's own notes (design contracts, measured specs): not shipped, so nothing may point at them."""
+
+
 def test_docs_refer_to_nothing_outside_the_repository() -> None:
     root = DOCS.parent
     for page in [root / "README.md", root / "CHANGELOG.md", *DOCS.glob("*.md")]:
         text = page.read_text(encoding="utf-8")
-        # The project's own notes (design contracts, measured specs) are not shipped: never point at them.
-        assert not re.search(r"DESIGN\.md|STYLE\.md|shared folder|(?<![\w/.-])(shared|spec)/", text), page
+        assert not UNSHIPPED.search(text), page
         for target in re.findall(r"\]\(([^)#]+)", text):
             if not target.startswith(("http://", "https://")):
                 assert (page.parent / target).exists(), f"{page}: broken link {target}"
+
+
+def test_code_comments_refer_to_nothing_outside_the_repository() -> None:
+    """Docstrings and comments point at docs/, which a user's clone has."""
+    root = DOCS.parent
+    for package in ("stitcher", "onebev_model", "cli", "bench", "tests"):
+        for path in (root / package).rglob("*.py"):
+            if path != Path(__file__).resolve():
+                assert not UNSHIPPED.search(path.read_text(encoding="utf-8")), path

@@ -1,6 +1,6 @@
 """The DeepAccident raw layout, read in one place: split files, scenarios, frames and their files.
 
-As downloaded (spec/datasets.md section 3)::
+As downloaded (docs/bev.md, DeepAccident-360)::
 
     ROOT/split_txt_files/{train,val,test}.txt      (split_txt_files.zip unzipped in ROOT)
     ROOT/<scenario_type>/<agent>/<folder>/<scenario>/<scenario>_<NNN>.<ext>

@@ -7,7 +7,7 @@ the cameras, whose UE -> optical axis swap is then folded into the intrinsic; re
 hold a plain upper-triangular K and an optical-frame extrinsic. Both give the same 3x4 projection
 ``intrinsic @ lidar_to_Camera[:3]``, which is what :func:`calibrated_rig` decomposes.
 
-- :func:`paper_rig`: what the authors feed their stitcher (spec/stitcher.md): the lidar->camera
+- :func:`paper_rig`: what the authors feed their stitcher (docs/panorama.md, geometry paper): the lidar->camera
   rotation and translation used directly, nominal 70/110 degree FOVs.
 - :func:`calibrated_rig`: true camera->ego poses in this project's ego frame (x forward, y LEFT,
   z up, metres) with OpenCV optical camera axes, as :class:`stitcher.stitching.camera.Camera` documents.

@@ -1,4 +1,4 @@
-"""The paper's stitching geometry exactly as the authors' code computes it (spec/stitcher.md).
+"""The paper's stitching geometry exactly as the authors' code computes it (docs/panorama.md).
 
 Each camera's image plane is tangent to a sphere of radius R_i = r_i + Delta_i (pixels) at the
 tangent point M_i given by the camera's yaw/pitch offset to the reference camera C4. A panorama ray

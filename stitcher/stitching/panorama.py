@@ -64,7 +64,7 @@ class CameraSampling(NamedTuple):
     pixel centres, OpenCV convention); ``weight``: (H, W) float32 blend weight, 0 where the camera
     does not contribute. ``box`` = (x_lo, y_lo, x_hi, y_hi): the source pixels a bilinear tap may
     read; a tap outside it reads -1, and a sample whose blue channel then interpolates below 0 is
-    dropped (the authors' border rule, spec/stitcher.md item 7; a geometry whose weights vanish
+    dropped (the authors' border rule, docs/panorama.md; a geometry whose weights vanish
     before the box edge never triggers it).
     """
 

@@ -1,4 +1,4 @@
-"""Write the procedural world in the DeepAccident raw layout (spec/datasets.md section 3).
+"""Write the procedural world in the DeepAccident raw layout (docs/bev.md, DeepAccident-360).
 
 ``<out>/<scenario_type>/ego_vehicle/{Camera_*,calib,label,lidar01,BEV_instance_camera}/<scenario>/
 <scenario>_<NNN>.*``, ``<out>/<scenario_type>/meta/<scenario>.txt`` and ``<out>/<split>.txt``.
@@ -14,8 +14,8 @@ BEV_instance_camera ``data``: (bev_size, bev_size, 4) uint8 BGRA seen from above
 centred on the ego, forward up (row 0 = bev_size/20 m ahead), the ego's left on the left;
 channel 2 = CARLA semantic tag (old numbering), channels 0-1 = vehicle instance id (low, high byte).
 
-``as_shipped`` writes the root as the DeepAccident download is laid out instead (spec/datasets.md
-section 3): split files in ``split_txt_files/``, BEV images with 3 channels (BGR), calibration
+``as_shipped`` writes the root as the DeepAccident download is laid out instead (docs/bev.md): split
+files in ``split_txt_files/``, BEV images with 3 channels (BGR), calibration
 recomputed for every frame in float32 from world transforms (so it jitters from frame to frame, as
 the real files do; taken about the town's centre, since CARLA towns lie within a few hundred metres
 of their origin), and every scenario written twice, as an ``..._accident`` and a ``..._normal`` twin

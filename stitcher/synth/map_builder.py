@@ -1,7 +1,7 @@
 """Hand-made nuScenes map expansions, and the devkit's own labels of them: the reference for the rasteriser.
 
-:class:`MapJson` writes a minimal map expansion v1.3 (spec/datasets.md section 1.3) from polygons and lines
-in global metres; :func:`devkit_labels` runs the reference recipe (spec/datasets.md section 4) on the plain
+:class:`MapJson` writes a minimal map expansion v1.3 (the devkit's map format) from polygons and lines
+in global metres; :func:`devkit_labels` runs the reference recipe (docs/bev.md) on the plain
 nuscenes-devkit, with only the smallest fix of its multi-part line bug, independently of
 ``stitcher.sources.nuscenes_map``. Used by the tests and the label benchmark.
 """
@@ -27,7 +27,7 @@ LINE_LAYERS = ("road_divider", "lane_divider", "traffic_light")
 
 
 class MapJson:
-    """A minimal nuScenes map expansion v1.3 (spec/datasets.md section 1.3): nodes, lines, polygons, layers."""
+    """A minimal nuScenes map expansion v1.3: nodes, lines, polygons, layers."""
 
     def __init__(self) -> None:
         self.tables: dict[str, list[dict]] = {name: [] for name in ("node", "line", "polygon", *POLYGON_LAYERS,
@@ -118,7 +118,7 @@ def devkit_line_fix() -> Iterator[None]:
 
 
 def devkit_labels(nusc_map: NuScenesMap, lidar2global: np.ndarray, drivable_area: str) -> np.ndarray:
-    """The reference recipe (spec/datasets.md section 4) on the plain devkit with the smallest line fix.
+    """The reference recipe (docs/bev.md) on the plain devkit with the smallest line fix.
 
     Independent of ``stitcher.sources.nuscenes_map``; the devkit is fixed only during the call
     (:func:`devkit_line_fix`).

@@ -1,4 +1,4 @@
-"""A location's map features as a nuScenes map expansion v1.3 JSON (spec/datasets.md section 1.3).
+"""A location's map features as a nuScenes map expansion v1.3 JSON (the devkit's map format).
 
 The map of a location holds the features of all its worlds (one per district). Every node is global
 metres in the ego_pose frame. Each polygon or line gets its own nodes (real

@@ -1,4 +1,4 @@
-"""The real nuScenes sensor rig (log n015-2018-07-24-11-22-45+0800, spec/datasets.md section 2.1).
+"""The real nuScenes sensor rig (log n015-2018-07-24-11-22-45+0800, its calibrated_sensor records).
 
 The only place these numbers live. Cameras are camera->ego (OpenCV optical axes: x right, y down,
 z forward; ego axes: x forward, y left, z up; metres), quaternions are [w, x, y, z] and the

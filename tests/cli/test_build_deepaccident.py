@@ -59,7 +59,7 @@ def expected_frames(root: Path, split: str) -> list[tuple[str, str, Path]]:
 
 
 def reference_labels(bev_npz: Path) -> np.ndarray:
-    """spec/datasets.md's processing, step by step: crop, rotate clockwise, one-hot, nearest resize."""
+    """The DeepAccident processing (docs/bev.md), step by step: crop, rotate clockwise, one-hot, nearest resize."""
     data = np.load(bev_npz)["data"]
     w = data.shape[0]
     s, e = np.int32(np.linspace(w * 0.1, w * 0.9, 2))

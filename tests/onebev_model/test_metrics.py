@@ -1,4 +1,4 @@
-"""The paper's BEV IoU (spec/model.md 1.8) against hand computations and its laws."""
+"""The paper's BEV IoU (the authors' evaluation code) against hand computations and its laws."""
 
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ from stitcher.sources.deepaccident_layout import read_bev_image
 
 
 def reference_labels(data: np.ndarray) -> np.ndarray:
-    """The processing as spec/datasets.md states it: one-hot of all 17 tags first, then the resize."""
+    """The processing as docs/bev.md states it: one-hot of all 17 tags first, then the resize."""
     w = data.shape[0]
     s, e = np.int32(np.linspace(w * 0.1, w * 0.9, 2))
     data = cv2.rotate(data[s:e, s:e], cv2.ROTATE_90_CLOCKWISE)

@@ -1,4 +1,4 @@
-"""The paper geometry: the authors' model, quirks included (spec/stitcher.md), on the real rig."""
+"""The paper geometry: the authors' model, quirks included (docs/panorama.md), on the real rig."""
 
 from __future__ import annotations
 
