@@ -179,3 +179,15 @@ def test_code_comments_refer_to_nothing_outside_the_repository() -> None:
         for path in (root / package).rglob("*.py"):
             if path != Path(__file__).resolve():
                 assert not UNSHIPPED.search(path.read_text(encoding="utf-8")), path
+
+
+def test_every_test_the_docs_cite_exists() -> None:
+    """A cited ``tests/<path>.py::test_name`` (the measured facts' evidence) names a file and a test that exist."""
+    root = DOCS.parent
+    pages = [root / "README.md", *DOCS.glob("*.md"), *(root / "tests" / "data").glob("*/README.md")]
+    cited = {match for page in pages
+             for match in re.findall(r"(tests/[\w/]+\.py)(?:::(\w+))?", page.read_text(encoding="utf-8"))}
+    assert cited
+    for path, test in cited:
+        assert (root / path).is_file(), path
+        assert not test or re.search(rf"^def {test}\(", (root / path).read_text(encoding="utf-8"), re.M), (path, test)
