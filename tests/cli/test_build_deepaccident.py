@@ -277,8 +277,10 @@ def test_paper_geometry_reproduces_the_authors_stitcher(tmp_path) -> None:
         ours = decode_panorama(h5["pano"][0].tobytes()).astype(np.float64)
     reference = cv2.imread(str(AUTHORS_FRAME / "reference_pano.webp")).astype(np.float64)
     mse = np.mean((ours - reference) ** 2)
-    assert 10 * np.log10(255.0 ** 2 / max(mse, 1e-12)) >= 40.0
-    assert np.mean(np.abs(ours - reference)) <= 1.0
+    # Measured 59.83 dB, mean |difference| 0.068 grey levels, largest 5 (tests/data/deepaccident-synth-frame); the
+    # bounds leave a margin for other OpenCV/BLAS builds, far above the 22 dB of the 0.1 focal-length bug.
+    assert 10 * np.log10(255.0 ** 2 / max(mse, 1e-12)) >= 57.0
+    assert np.mean(np.abs(ours - reference)) <= 0.1 and np.abs(ours - reference).max() <= 8
 
 
 # ---- the root as the download ships it ----------------------------------------------------------------
