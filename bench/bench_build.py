@@ -56,7 +56,7 @@ from stitcher.stitching.camera import Rig
 from stitcher.stitching.geometry import PaperGeometry
 from stitcher.stitching.lut import get_lookup_table
 from stitcher.stitching.remap import apply_border_rule, blend_cells, remap_segments
-from stitcher.synth import make_nuscenes
+from stitcher.synth.nuscenes import make_nuscenes
 
 TARGET_STITCH, TARGET_BUILD, TARGET_SCALING = 1.1, 1.3, 1.8
 # 40 frames (24 mini_train + 16 mini_val) make 10 shards of 4, 5 for each of 2 workers; shards of 8 made 5, and the

@@ -23,7 +23,7 @@ from benchlib import load_average
 from stitcher.classes import DEEPACCIDENT_TAGS
 from stitcher.sources.deepaccident import DeepAccidentSource, bev_labels
 from stitcher.sources.deepaccident_layout import read_bev_image
-from stitcher.synth import make_deepaccident
+from stitcher.synth.deepaccident import make_deepaccident
 
 
 def reference_labels(data: np.ndarray) -> np.ndarray:

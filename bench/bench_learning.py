@@ -32,7 +32,7 @@ from stitcher.reports.preview import learning_chart
 from stitcher.reports.stats import shard_set_stats
 from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.sources.nuscenes_objects import ObjectLabels
-from stitcher.synth import make_nuscenes
+from stitcher.synth.nuscenes import make_nuscenes
 
 MIN_PIXEL_SHARE = 0.01
 

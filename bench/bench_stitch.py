@@ -94,8 +94,8 @@ def psnr(a: np.ndarray, b: np.ndarray, table: LookupTable) -> float:
 
 def quality_rows() -> list[str]:
     """PSNR of each geometry against ideal panoramas over the pixels it sees: synthetic frames, a sky at infinity."""
-    from stitcher.synth import make_nuscenes
     from stitcher.synth.far_scene import far_scene
+    from stitcher.synth.nuscenes import make_nuscenes
     from stitcher.synth.rig import nuscenes_rig
 
     variants = [PaperGeometry(), CalibratedGeometry(), CalibratedGeometry(math.inf)]

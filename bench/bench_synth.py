@@ -19,8 +19,11 @@ from pathlib import Path
 
 from benchlib import load_average
 
-from stitcher.synth import Scene, make_deepaccident, make_nuscenes, make_world, render_camera, render_panorama
+from stitcher.synth.deepaccident import make_deepaccident
+from stitcher.synth.nuscenes import make_nuscenes
+from stitcher.synth.render import Scene, render_camera, render_panorama
 from stitcher.synth.rig import nuscenes_rig
+from stitcher.synth.world import make_world
 
 
 def _timed_make(make, **kwargs) -> tuple[int, float, float | None]:

@@ -19,7 +19,7 @@ import time
 import numpy as np
 from benchlib import load_average
 
-from stitcher.synth import make_nuscenes
+from stitcher.synth.nuscenes import make_nuscenes
 from stitcher.synth.variety import Variety, label_variety, root_labels, shard_labels
 
 

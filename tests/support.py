@@ -44,7 +44,7 @@ from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.stitching.lut import LookupTable
 from stitcher.stitching.panorama import column_azimuth
 from stitcher.stitching.remap import SUBPIXEL, WEIGHT_ONE
-from stitcher.synth import make_nuscenes
+from stitcher.synth.nuscenes import make_nuscenes
 from stitcher.synth.procedural_shards import write_procedural_shards
 
 
@@ -190,7 +190,8 @@ def scan_and_grads(fn, inputs: dict, seed: int = 1, **kwargs) -> tuple[torch.Ten
     return y, dict(zip(given_names, grads))
 
 
-# The LIDAR_TOP pose of the genuine scene-0061 key frame (its calibrated_sensor and ego_pose records), rounded: lidar x yaw ~160 deg.
+# The LIDAR_TOP pose of the genuine scene-0061 key frame (its calibrated_sensor and ego_pose records), rounded:
+# lidar x yaw ~160 deg.
 LIDAR_XYZ = (411.3, 1180.9, 1.84)
 LIDAR_YAW_DEG = 159.9
 

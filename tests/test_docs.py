@@ -31,7 +31,8 @@ from stitcher.sources.nuscenes_objects import ObjectLabels
 from stitcher.sources.release import ReleaseSource
 from stitcher.stitching.camera_subset import CameraSubset
 from stitcher.stitching.geometry import CalibratedGeometry
-from stitcher.synth import make_deepaccident, make_nuscenes
+from stitcher.synth.deepaccident import make_deepaccident
+from stitcher.synth.nuscenes import make_nuscenes
 from stitcher.synth.release import make_release
 from tests.support import write_toy_shards
 

@@ -24,7 +24,7 @@ from stitcher.formats.codec import decode_panorama
 from stitcher.formats.shards import file_sha256, read_manifest
 from stitcher.reports.stats import raw_deepaccident_stats
 from stitcher.sources.deepaccident import DeepAccidentSource
-from stitcher.synth import make_deepaccident
+from stitcher.synth.deepaccident import make_deepaccident
 from tests.support import assert_fails_naming
 
 SCENARIOS = {"train": 2, "val": 1, "test": 1}

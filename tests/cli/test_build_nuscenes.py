@@ -38,8 +38,8 @@ from stitcher.sources.nuscenes_map import rasterizer_for
 from stitcher.stitching.camera_subset import CameraSubset
 from stitcher.stitching.geometry import PaperGeometry
 from stitcher.stitching.lut import get_lookup_table
-from stitcher.synth import make_nuscenes
 from stitcher.synth.map_builder import devkit_line_fix
+from stitcher.synth.nuscenes import make_nuscenes
 from tests.support import (assert_fails_naming, assert_reproduces_reference, independent_mask, levelled, remount,
                            small_file_system, temporaries)
 

@@ -19,7 +19,7 @@ from cli.compare import main
 from cli.import_ import main as import_main
 from stitcher.formats.shards import ShardReader, manifest_shards, read_manifest
 from stitcher.sources.release import LAYOUTS
-from stitcher.synth import make_nuscenes
+from stitcher.synth.nuscenes import make_nuscenes
 from stitcher.synth.release import make_release, write_release_labels
 from tests.support import assert_fails_naming
 

@@ -24,7 +24,7 @@ from stitcher.classes import NUSCENES_CLASSES
 from stitcher.errors import OneBevError
 from stitcher.sources.nuscenes import NuScenesSource
 from stitcher.sources.nuscenes_objects import ObjectLabels
-from stitcher.synth import make_nuscenes
+from stitcher.synth.nuscenes import make_nuscenes
 from tests.support import authors_state, save_authors_checkpoint, shrunk_copy, tiny_network, write_toy_shards
 
 BATCH_SHAPE = (2, 3, 64, 1024)

@@ -21,8 +21,9 @@ from stitcher.stitching.camera import Rig
 from stitcher.stitching.camera_subset import CameraSubset
 from stitcher.stitching.geometry import (DEFAULT_SPHERE_RADIUS_M, GEOMETRY_NAMES, CalibratedGeometry, PaperGeometry,
                                          resolve)
-from stitcher.synth import make_deepaccident, make_nuscenes
+from stitcher.synth.deepaccident import make_deepaccident
 from stitcher.synth.far_scene import far_scene
+from stitcher.synth.nuscenes import make_nuscenes
 from stitcher.synth.rig import nuscenes_rig
 
 SMALL_IMAGE = (400, 225)

@@ -16,10 +16,10 @@ from shapely.geometry import Point
 
 from stitcher.classes import CARLA_TAGS, DEEPACCIDENT_CAMERAS
 from stitcher.reports.palette import palette
-from stitcher.synth import make_deepaccident, make_world
 from stitcher.synth.contact_sheet import MARKER_RADIUS, SURROUND_ORDER, deepaccident_contact_sheet
-from stitcher.synth.deepaccident import SPEED_MPS, WORLD_LOCATION
+from stitcher.synth.deepaccident import SPEED_MPS, WORLD_LOCATION, make_deepaccident
 from stitcher.synth.raster import ASPHALT, GROUND_COLOURS, WALKWAY
+from stitcher.synth.world import make_world
 
 SIZE, BEV = (200, 112), 400
 NAME = re.compile(r"^Town\d+\w*_type\d{3}_subtype\d{4}_scenario\d{5}$")

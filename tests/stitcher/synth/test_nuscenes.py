@@ -26,11 +26,10 @@ from stitcher.classes import NUSCENES_CAMERAS, NUSCENES_CLASSES
 from stitcher.errors import DataError
 from stitcher.reports.palette import palette
 from stitcher.stitching.camera import Camera
-from stitcher.synth import make_nuscenes
 from stitcher.synth.caster import MAX_DISTANCE_M
 from stitcher.synth.contact_sheet import (MARKER_RADIUS, SURROUND_ORDER, compose, nuscenes_contact_sheet,
                                           write_contact_sheet)
-from stitcher.synth.nuscenes import scene_names, scene_worlds
+from stitcher.synth.nuscenes import make_nuscenes, scene_names, scene_worlds
 from stitcher.synth.raster import ASPHALT, GRASS, GROUND_COLOURS
 from stitcher.synth.render import Scene, camera_rays, cast_rays, render_camera, render_rays
 from stitcher.synth.rig import nuscenes_rig

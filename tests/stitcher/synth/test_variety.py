@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stitcher.classes import NUSCENES_CLASSES
-from stitcher.synth import make_nuscenes
+from stitcher.synth.nuscenes import make_nuscenes
 from stitcher.synth.variety import label_variety, root_labels, shard_labels
 from tests.support import write_shard_set
 
